@@ -1,15 +1,18 @@
-"""The main job: text → HumanMotion → JointTrajectory → BalanceReport → servo stream.
+"""The main job: text → HumanMotion (feet planted) → JointTrajectory → BalanceReport → servo stream.
 
 This is the one module of ``parco`` that reaches into the other stages, and only
 lazily inside functions, so importing it stays cheap. Each function mirrors one CLI
 stage and takes and returns the stage contracts::
 
     from parco import pipeline
-    motion = pipeline.generate("a person waves with the right hand", seed=0)
+    motion = pipeline.generate("a person waves with the right hand", seed=0)   # feet planted
     traj, quality = pipeline.retarget(motion)
     report = pipeline.check(traj)
     summary = pipeline.stream(traj, report)            # virtual servo bus by default
 
+``generate`` plants the stance feet of the generated motion by default
+(``parco.cleanup.clean_foot_contacts`` with the robot's contact thresholds; ``clean_feet=False``
+returns the model's raw output; ``cleanup()`` runs that step alone and returns its report).
 ``run()`` chains them, writes every contract into one folder and stops at the first
 failing stage with a ``StageFailed`` error naming the stage.
 """
@@ -25,7 +28,7 @@ from typing import Callable
 
 from parco.errors import BridgeError
 
-STAGES = ("generate", "retarget", "check", "stream")
+STAGES = ("generate", "cleanup", "retarget", "check", "stream")
 
 
 class StageFailed(BridgeError):
@@ -52,6 +55,7 @@ class RunResult:
     out_dir: Path
     stages: list[StageResult] = field(default_factory=list)
     files: dict[str, Path] = field(default_factory=dict)
+    cleanup: dict | None = None      # the foot cleanup's report (``CleanupReport.to_dict``), when it ran
 
     @property
     def total_s(self) -> float:
@@ -83,9 +87,28 @@ def load_model(checkpoint: str | Path | None = None):
 
 
 def generate(text: str, *, seed: int | None = None, length_s: float | None = None,
-             checkpoint: str | Path | None = None):
-    """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``)."""
-    return load_model(checkpoint).generate(text, seed=seed, length_s=length_s)
+             checkpoint: str | Path | None = None, clean_feet: bool = True, robot="default"):
+    """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
+    (``cleanup``) unless ``clean_feet=False``."""
+    motion = load_model(checkpoint).generate(text, seed=seed, length_s=length_s)
+    return cleanup(motion, robot)[0] if clean_feet else motion
+
+
+def cleanup_config(robot="default"):
+    """``CleanupConfig`` whose stance thresholds are the robot's retarget ``[foot]`` contact thresholds,
+    so that the retargeter's contact rule sees every planted foot in contact."""
+    from parco.cleanup import CleanupConfig
+    from retarget.config import load_config
+
+    foot = load_config(_robot(robot).config_path).foot
+    return CleanupConfig(height_m=foot.contact_height_m, speed_m_s=foot.contact_speed_m_s)
+
+
+def cleanup(motion, robot="default", *, cfg=None):
+    """``HumanMotion`` → (``HumanMotion`` with the stance feet planted, ``CleanupReport``)."""
+    from parco.cleanup import clean_foot_contacts
+
+    return clean_foot_contacts(motion, cfg or cleanup_config(robot))
 
 
 def retarget(motion, robot="default", *, balance: bool = True, keep_going: bool = False):
@@ -119,8 +142,12 @@ def _slug(text: str) -> str:
 def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: str | None = "virtual",
         baud: int = 2_000_000, seed: int | None = 0, length_s: float | None = None, balance: bool = True,
         render: bool = False, checkpoint: str | Path | None = None, force: bool = False,
-        realtime: bool = True, echo: Callable[[str], None] | None = print) -> RunResult:
-    """Run every stage, writing all contracts into ``out_dir``; raise ``StageFailed`` at the first failure."""
+        realtime: bool = True, clean_feet: bool = True,
+        echo: Callable[[str], None] | None = print) -> RunResult:
+    """Run every stage, writing all contracts into ``out_dir``; raise ``StageFailed`` at the first failure.
+
+    ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
+    feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``."""
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
     out.mkdir(parents=True, exist_ok=True)
     result = RunResult(out_dir=out)
@@ -144,11 +171,19 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     robot_spec = _robot(robot)
 
     def do_generate():
-        motion = generate(text, seed=seed, length_s=length_s, checkpoint=checkpoint)
-        path = out / "motion.npz"
+        motion = generate(text, seed=seed, length_s=length_s, checkpoint=checkpoint, clean_feet=False)
+        path = out / ("motion_raw.npz" if clean_feet else "motion.npz")
         motion.save(path)
-        result.files["motion"] = path
+        result.files["motion_raw" if clean_feet else "motion"] = path
         return motion, f"{motion.n_frames} frames ({motion.duration_s:.1f} s) -> {path}", True
+
+    def do_cleanup():
+        cleaned, rep = cleanup(motion, robot_spec)
+        path = out / "motion.npz"
+        cleaned.save(path)
+        result.files["motion"] = path
+        result.cleanup = rep.to_dict()
+        return cleaned, f"{rep.summary()} -> {path}", True
 
     def do_retarget():
         traj, quality = retarget(motion, robot_spec, balance=balance)
@@ -201,6 +236,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
 
     say(f"parco run: {text!r} -> {out}")
     motion = stage("generate", do_generate)
+    if clean_feet:
+        motion = stage("cleanup", do_cleanup)
     traj = stage("retarget", do_retarget)
     report = stage("check", do_check)
     if port:
@@ -220,6 +257,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--length", type=float, default=None, help="motion length in seconds, 1-10 (default: model decides)")
     p.add_argument("--no-balance", action="store_true", help="retarget without the balance-aware mode")
+    p.add_argument("--no-foot-cleanup", action="store_true",
+                   help="retarget the model's raw motion (default: stance feet are planted first, parco.cleanup)")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
     p.add_argument("--force", action="store_true", help="stream even if the balance check fails (dangerous on hardware)")
@@ -231,7 +270,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         run(args.text, out_dir=args.out, robot=args.robot, port=port, baud=args.baud, seed=args.seed,
             length_s=args.length, balance=not args.no_balance, render=args.render, checkpoint=args.checkpoint,
-            force=args.force)
+            force=args.force, clean_feet=not args.no_foot_cleanup)
     except StageFailed as exc:
         print(f"parco run: {exc}", file=sys.stderr)
         return exc.exit_code
