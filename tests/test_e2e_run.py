@@ -17,9 +17,13 @@ def test_parco_run_cli_writes_every_contract(tmp_path):
          "--out", str(out), "--length", "2", "--seed", "1"],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    for stage in ("generate", "retarget", "check", "stream", "total"):
+    for stage in ("generate", "cleanup", "retarget", "check", "stream", "total"):
         assert stage in proc.stdout
+    assert "feet planted" in proc.stdout
     motion = HumanMotion.load(out / "motion.npz")
+    raw = HumanMotion.load(out / "motion_raw.npz")
+    assert "foot-contact cleanup" in motion.source and "cleanup" not in raw.source
+    assert raw.n_frames == motion.n_frames
     traj = JointTrajectory.load(out / "traj.npz")
     report = json.loads((out / "report.json").read_text())
     assert report["schema"] == "BalanceReport/1" and report["passed"] is True
@@ -38,3 +42,11 @@ def test_run_stops_at_first_failing_stage(tmp_path):
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and "generate" in err[0], proc.stderr
     assert not (tmp_path / "r" / "traj.npz").exists()
+
+
+def test_run_flags_turn_the_foot_cleanup_off():
+    from parco.pipeline import build_parser
+
+    p = build_parser("parco run")
+    assert p.parse_args(["walk"]).no_foot_cleanup is False
+    assert p.parse_args(["walk", "--no-foot-cleanup"]).no_foot_cleanup is True
