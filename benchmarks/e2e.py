@@ -1,9 +1,12 @@
 """End-to-end timing of `parco run` (issue: whole run <= 10 s for a 5 s motion, plus real-time streaming).
 
-Runs the CLI in fresh interpreters (so model loading and imports are counted), N times,
-and prints per-stage medians side by side with the whole wall time.
+Runs the CLI in fresh interpreters (so model loading and imports are counted), once per seed,
+and prints one row per run (the stage it stopped at and why), then per-stage medians and the
+whole wall time.  ``--compare-cleanup`` runs every seed with and without the foot cleanup
+(``--no-foot-cleanup``) side by side.
 
-    python benchmarks/e2e.py [--runs 3] [--length 5] [--text "..."]
+    python benchmarks/e2e.py [--seeds 0-4] [--length 5 | --length model] [--text "..."]
+                             [--stream virtual|none] [--compare-cleanup]
 """
 from __future__ import annotations
 
@@ -16,54 +19,92 @@ import tempfile
 import time
 from pathlib import Path
 
-STAGES = ("generate", "retarget", "check", "stream", "total")
+STAGES = ("generate", "cleanup", "retarget", "check", "stream", "total")
 
 
-def one_run(text: str, length: float, seed: int, out: Path) -> tuple[float, dict[str, float]]:
+def one_run(text: str, length: str, seed: int, out: Path, stream: str, cleanup: bool) -> tuple[float, dict]:
+    cmd = [sys.executable, "-m", "parco.cli", "run", text, "--out", str(out), "--seed", str(seed), "--stream", stream]
+    if length != "model":
+        cmd += ["--length", length]
+    if not cleanup:
+        cmd.append("--no-foot-cleanup")
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "parco.cli", "run", text, "--out", str(out),
-                           "--length", str(length), "--seed", str(seed)], capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    times = {"failed": None}
+    times: dict = {"failed": None, "frames": None}
     if proc.returncode != 0:
-        times["failed"] = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
+        last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
+        times["failed"] = last
     for line in proc.stdout.splitlines():
         m = re.match(r"\s+(\w+)\s+([\d.]+) s", line)
         if m and m.group(1) in STAGES:
             times[m.group(1)] = float(m.group(2))
+        f = re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)
+        if f:
+            times["frames"] = int(f.group(1))
     return wall, times
+
+
+def _seeds(spec: str) -> list[int]:
+    if "-" in spec:
+        a, b = spec.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(x) for x in spec.split(",")]
+
+
+def _outcome(times: dict) -> str:
+    if not times["failed"]:
+        return "PASS"
+    m = re.search(r"stage '(\w+)' failed: (.*)", times["failed"])
+    if not m:
+        return times["failed"][:90]
+    why = m.group(2).split(" -> ")[0].split(" (outputs so far")[0]
+    why = re.sub(r"; pass --keep-going.*", "", why)
+    return f"{m.group(1)}: {why[:100]}"
+
+
+def report(label: str, runs: list[tuple[int, float, dict]], args) -> None:
+    ok = [r for r in runs if not r[2]["failed"]]
+    print(f"\n== {label}: {len(ok)}/{len(runs)} completed every stage "
+          f"(text={args.text!r}, length={args.length}, stream={args.stream})")
+    print(f"{'seed':>4} {'frames':>6} {'wall s':>7}  outcome")
+    for seed, wall, t in runs:
+        print(f"{seed:>4} {str(t['frames'] or '?'):>6} {wall:7.2f}  {_outcome(t)}")
+    print(f"{'stage':<10} {'median s':>9} {'min s':>7} {'max s':>7} {'runs':>5}")
+    for s in STAGES:
+        v = [t[s] for _, _, t in runs if s in t]
+        if v:
+            print(f"{s:<10} {statistics.median(v):9.2f} {min(v):7.2f} {max(v):7.2f} {len(v):5d}")
+    if not ok:
+        print("no run completed every stage: no whole-run timing")
+        return
+    walls = [w for _, w, _ in ok]
+    stream = statistics.median([t.get("stream", 0.0) for _, _, t in ok])
+    wall = statistics.median(walls)
+    print(f"{'wall':<10} {wall:9.2f} {min(walls):7.2f} {max(walls):7.2f} {len(walls):5d}   (completed runs only)")
+    print(f"wall without streaming: {wall - stream:.2f} s (target <= 10 s); whole wall {wall:.2f} s (target <= 15 s)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--length", type=float, default=5.0)
+    ap.add_argument("--seeds", default="0-2", help="seed range a-b or list a,b,c (default 0-2)")
+    ap.add_argument("--runs", type=int, default=None, help="shorthand for --seeds 0-(N-1)")
+    ap.add_argument("--length", default="5", help="seconds, or 'model' to let the model decide (default 5)")
     ap.add_argument("--text", default="a person walks forward and waves with the left hand")
+    ap.add_argument("--stream", default="virtual", help="virtual (real-time, default) or none")
+    ap.add_argument("--compare-cleanup", action="store_true", help="also run every seed with --no-foot-cleanup")
     args = ap.parse_args()
-    walls, per_stage, failures = [], {s: [] for s in STAGES}, 0
+    seeds = list(range(args.runs)) if args.runs else _seeds(args.seeds)
+    configs = [("foot cleanup on (default)", True)] + ([("foot cleanup off", False)] if args.compare_cleanup else [])
+    results: dict[str, list] = {label: [] for label, _ in configs}
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.runs):
-            wall, times = one_run(args.text, args.length, i, Path(tmp) / f"r{i}")
-            if times["failed"]:
-                print(f"run {i} (seed {i}) did not complete: {times['failed']}")
-                failures += 1
-            if not times["failed"]:
-                walls.append(wall)
-            for s in STAGES:
-                per_stage[s].append(times.get(s, float("nan")))
-    print(f"parco run, {args.length:g} s motion, {args.runs} runs (fresh interpreter each, seeds 0..{args.runs - 1}), "
-          f"text={args.text!r}; {args.runs - failures}/{args.runs} completed every stage")
-    print(f"{'stage':<10} {'median s':>9} {'min s':>7} {'max s':>7}")
-    for s in STAGES:
-        v = [x for x in per_stage[s] if x == x] or [float("nan")]  # stages a failed run never reached are NaN
-        print(f"{s:<10} {statistics.median(v):9.2f} {min(v):7.2f} {max(v):7.2f}")
-    stream = statistics.median([x for x in per_stage["stream"] if x == x] or [0.0])
-    if not walls:
-        print("no run completed every stage: no whole-run timing")
-        return
-    wall = statistics.median(walls)
-    print(f"{'wall':<10} {wall:9.2f} {min(walls):7.2f} {max(walls):7.2f}   (completed runs only)")
-    print(f"wall without streaming: {wall - stream:.2f} s (target <= 10 s); whole wall {wall:.2f} s (target <= 15 s)")
+        for seed in seeds:
+            for label, clean in configs:      # interleaved, so both see the same machine load
+                wall, times = one_run(args.text, args.length, seed, Path(tmp) / f"{seed}_{int(clean)}",
+                                      args.stream, clean)
+                results[label].append((seed, wall, times))
+    for label, _ in configs:
+        report(label, results[label], args)
 
 
 if __name__ == "__main__":
