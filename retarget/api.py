@@ -22,6 +22,7 @@ from retarget.trajectory import STATUS_ACCEPTABLE, STATUS_FAILED, STATUS_INPUT_N
 
 
 EXTRAPOLATE = True      # initial guess = constant-velocity prediction from the last two frames
+TOUCHDOWN_REACH_M = 0.015   # balance mode: a landing sole this close to its planned foothold is put on it
 
 
 class MotionInputError(RetargetError):
@@ -62,12 +63,14 @@ def _fill_nan(j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def solve_frames(robot: LoadedRobot, tg: Targets, fps: float, *, keep_going: bool,
                  skip: np.ndarray | None = None, com_targets: np.ndarray | None = None,
-                 clearance: np.ndarray | None = None, dq_max: np.ndarray | None = None) -> dict[str, Any]:
+                 clearance: np.ndarray | None = None, dq_max: np.ndarray | None = None,
+                 foot_anchors: np.ndarray | None = None) -> dict[str, Any]:
     """Per-frame IK over a whole clip; returns arrays (q, base_pos, base_quat, status, residual, iters).
 
     ``com_targets`` (T, 3) = (x, y, weight) per frame pulls the COM (the balance pass);
-    ``clearance`` (T, 2) [m] minimum swing-foot height per frame, ``dq_max`` (n,) per-joint step
-    bound [rad/frame] (default ``max_speed_rad_s / fps``) -- both from the balance pass.
+    ``clearance`` (T, 2) [m] minimum swing-foot height per frame, ``dq_max`` (n,) or (T, n) per-joint step
+    bound [rad/frame] (default ``max_speed_rad_s / fps``), ``foot_anchors`` (T, 2, 2) sole xy to
+    hold per frame (NaN: the default, a stance sole stays where it landed) -- all from the balance pass.
     """
     from retarget.solver import IKFailed, frame_solver, mat_to_quat
 
@@ -95,11 +98,20 @@ def solve_frames(robot: LoadedRobot, tg: Targets, fps: float, *, keep_going: boo
         anchors = None
         if prev_soles is not None and t > 0:
             anchors = np.where((tg.contact[t] & tg.contact[t - 1])[:, None], prev_soles[:, :2], np.nan)
+        if foot_anchors is not None and t > 0:
+            # planned footholds: a landing foot is put on its foothold when it is within reach
+            # (``TOUCHDOWN_REACH_M``; otherwise it lands where it is: no one-frame jump); a stance
+            # foot stays where it landed
+            fa = foot_anchors[t].copy()
+            if prev_soles is not None:
+                held = tg.contact[t - 1][:, None] | (np.linalg.norm(prev_soles[:, :2] - fa, axis=1) > TOUCHDOWN_REACH_M)[:, None]
+                fa = np.where(held, np.nan, fa)
+            anchors = np.where(np.isfinite(fa), fa, np.nan if anchors is None else anchors)
         if skip is not None and skip[t]:
             r = None
         else:
             r = fs.solve(t, tg.pos[t], quat_ref, x_prev, tg.torso_rot[t], tg.foot_rot[t], head[t],
-                         tg.contact[t], anchors, q_prev, dq, warm,
+                         tg.contact[t], anchors, q_prev, dq[t] if np.ndim(dq) == 2 else dq, warm,
                          None if com_targets is None else com_targets[t], x_guess,
                          None if clearance is None else clearance[t])
         if r is None or r.status == STATUS_FAILED:

@@ -2,7 +2,7 @@
 
 ``support_phases`` plans the weight shift onto the stance foot ``SHIFT_S`` before lift-off and
 keeps it until ``SHIFT_S`` after touch-down; ``swing_clearance`` is a minimum swing-foot height
-profile; ``flat_feet`` replaces the toe targets by those of a flat foot; ``balance_speed_bounds``
+profile; ``plan_footsteps`` holds the stance feet on footholds and plans the swing paths; ``flat_feet`` replaces the toe targets by those of a flat foot; ``balance_speed_bounds``
 is the per-joint step bound of the re-solve (``[balance] leg_max_speed_rad_s`` on the legs).
 """
 from __future__ import annotations
@@ -39,24 +39,46 @@ def flat_feet(rob: LoadedRobot, tg: Targets) -> Targets:
 LEG_JOINT_KEYS = ("hip", "knee", "ank")
 
 
-def balance_speed_bounds(rob: LoadedRobot, fps: float) -> np.ndarray:
-    """(n,) per-frame step bound [rad]: ``balance.leg_max_speed_rad_s`` on hip/knee/ankle joints
+def balance_speed_bounds(rob: LoadedRobot, fps: float, contact: np.ndarray | None = None) -> np.ndarray:
+    """Per-frame step bound [rad]: ``balance.leg_max_speed_rad_s`` on hip/knee/ankle joints
     (the servos keep torque for the load; lift-off snaps are spread over more frames), the
-    config's ``max_speed_rad_s`` elsewhere."""
+    config's ``max_speed_rad_s`` elsewhere: (n,).  With ``contact`` (T, 2): (T, n), and the
+    lower bound only on the legs whose foot is on the ground at t or t-1 -- an unloaded swing
+    leg keeps the full servo bound (at 2.5 rad/s a human-length swing lags its path by 15-25 mm
+    and lands off its foothold)."""
     cfg = rob.cfg
-    dq = np.full(rob.n, cfg.max_speed_rad_s / fps)
+    full = cfg.max_speed_rad_s / fps
+    dq = np.full(rob.n, full)
     leg = cfg.balance.leg_max_speed_rad_s
+    side = np.full(rob.n, -1)
     if leg > 0:
         for i, name in enumerate(rob.joint_names):
             if any(k in name for k in LEG_JOINT_KEYS):
                 dq[i] = min(dq[i], leg / fps)
-    return dq
+                side[i] = 0 if name.startswith(("l_", "L_", "left")) else 1 if name.startswith(("r_", "R_", "right")) else -1
+    if contact is None:
+        return dq
+    T = len(contact)
+    out = np.tile(dq, (T, 1))
+    loaded = contact.copy()
+    loaded[1:] |= contact[:-1]
+    for i in np.flatnonzero(side >= 0):
+        out[~loaded[:, side[i]], i] = full
+    return out
+
+
+def swing_lift(s: np.ndarray) -> np.ndarray:
+    """Swing height profile over the swing phase ``s`` in [0, 1], peak 1 at s = 0.5: ``(1 - cos 2 pi s) / 2``,
+    zero vertical speed at lift-off and touch-down (a ``sin(pi s)`` profile lands the lagging foot
+    with speed, on an edge, and the robot rocks onto it)."""
+    return 0.5 * (1.0 - np.cos(2.0 * np.pi * s))
 
 
 def swing_clearance(contact: np.ndarray, height_m: float | None = None) -> np.ndarray:
     """(T, 2) minimum sole-corner height [m] per frame: ``height_m * sin(pi * phase)`` over each
     swing phase (0 on stance frames).  The position servos sag and lag by 0.05-0.1 rad, which
-    drops an unconstrained swing foot (human swing ~15 mm at robot scale) onto the floor."""
+    drops an unconstrained swing foot (human swing ~15 mm at robot scale) onto the floor.
+    Shape: ``swing_lift``."""
     T = len(contact)
     height_m = SWING_CLEARANCE_M if height_m is None else height_m
     out = np.zeros((T, 2))
@@ -70,7 +92,7 @@ def swing_clearance(contact: np.ndarray, height_m: float | None = None) -> np.nd
             while e < T and not contact[e, s]:
                 e += 1
             n = e - t
-            out[t:e, s] = height_m * np.sin(np.pi * (np.arange(n) + 1) / (n + 1))
+            out[t:e, s] = height_m * swing_lift((np.arange(n) + 1) / (n + 1))
             t = e
     return out
 
@@ -93,3 +115,139 @@ def support_phases(contact: np.ndarray, fps: float, shift_s: float | None = None
             stance = contact[ss[i]]
             out[t] = stance
     return out
+
+
+FOOTSTEPS = True        # balance mode: stance feet held on planned footsteps, swing feet on a planned path
+SWING_TARGET_M = 0.03   # peak sole height of the planned swing path [m] (hard minimum: SWING_CLEARANCE_M)
+
+
+def _stance_runs(c: np.ndarray) -> list[tuple[int, int]]:
+    runs, t = [], 0
+    while t < len(c):
+        if not c[t]:
+            t += 1
+            continue
+        e = t
+        while e < len(c) and c[e]:
+            e += 1
+        runs.append((t, e))
+        t = e
+    return runs
+
+
+def _yaw_rot(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    return s ** 3 * (10 - 15 * s + 6 * s ** 2)
+
+
+def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarray, soles: np.ndarray,
+                   swing_height_m: float | None = None):
+    """Footstep plan of the balance mode from a per-frame solution (``kp`` (T, K, 3) keypoints,
+    ``feet`` (T, 2, 9) foot rotations, ``soles`` (T, 2, 3), all of that solution).
+
+    Each stance phase of ``tg.contact`` becomes one footstep: the sole xy where that solution put
+    it (the human's landing spot at robot scale) and the foot's mean heading over the phase,
+    flat on the floor.  Between two footsteps the swing sole follows a minimum-jerk path in xy and
+    heading with a ``swing_height_m * swing_lift(s)`` lift, flat.  Returns ``(targets, anchors,
+    feet_plan, soles_plan)``: the targets with the ankle/toe keypoints and foot headings of that
+    plan, ``anchors`` (T, 2, 2) sole xy to hold on stance frames (NaN elsewhere), and the planned
+    foot rotations (T, 2, 9) and soles (T, 2, 3) (the support polygons of the COM plan).
+
+    A walking engineer's order: footholds first, the COM planned over them, the IK holds both.
+    Without it the COM-tracking re-solve moves the stance feet 20-35 mm (the shifted pelvis
+    pulls the legs), so the planned COM is no longer over the foot the robot stands on."""
+    import dataclasses
+
+    h = SWING_TARGET_M if swing_height_m is None else swing_height_m
+    T = len(kp)
+    pos = tg.pos.copy()
+    frot = tg.foot_rot.copy()
+    anchors = np.full((T, 2, 2), np.nan)
+    feet_plan = feet.copy()
+    soles_plan = soles.copy()
+    for s, side in enumerate(("L", "R")):
+        idx = [tg.names.index(n) for n in (f"{side}_ankle", f"{side}_foot") if n in tg.names]
+        runs = _stance_runs(tg.contact[:, s])
+        if not runs:
+            continue
+        steps = []
+        for a, e in runs:
+            p = np.median(soles[a:e, s, :2], axis=0)
+            hx = feet[a:e, s, [0, 3]].sum(axis=0)
+            yaw = float(np.arctan2(hx[1], hx[0]))
+            steps.append((a, e, p, yaw))
+        # keypoint offsets from the sole in a yaw-only foot frame (from the solution's stance frames)
+        st = np.flatnonzero(tg.contact[:, s])
+        offs = []
+        for k in idx:
+            o = []
+            for t in st:
+                hx = feet[t, s, [0, 3]]
+                R = _yaw_rot(float(np.arctan2(hx[1], hx[0])))
+                o.append(R.T @ (kp[t, k] - soles[t, s]))
+            offs.append(np.median(np.array(o), axis=0))
+        path_p = np.zeros((T, 3))
+        path_yaw = np.zeros(T)
+        for i, (a, e, p, yaw) in enumerate(steps):
+            path_p[a:e, :2], path_yaw[a:e] = p, yaw
+            anchors[a:e, s] = p
+            if i == 0:               # before the first stance: hold that footstep's heading, keep xy
+                path_p[:a, :2] = soles[:a, s, :2]
+                path_yaw[:a] = yaw
+            if i + 1 < len(steps):
+                b, _, p1, yaw1 = steps[i + 1]
+                n = b - e + 1
+                sgrid = (np.arange(1, n) / n)
+                w = _min_jerk(sgrid)
+                dyaw = (yaw1 - yaw + np.pi) % (2 * np.pi) - np.pi
+                path_p[e:b, :2] = p[None] + w[:, None] * (p1 - p)[None]
+                path_p[e:b, 2] = h * swing_lift(sgrid)
+                path_yaw[e:b] = yaw + w * dyaw
+            else:                    # after the last stance: keep the solution's path
+                path_p[e:, :2] = soles[e:, s, :2]
+                path_p[e:, 2] = soles[e:, s, 2]
+                path_yaw[e:] = yaw
+        first = steps[0][0]
+        last = steps[-1][1]
+        for t in range(first, last):
+            R = _yaw_rot(path_yaw[t])
+            frot[t, s] = R
+            feet_plan[t, s] = R.reshape(-1)
+            soles_plan[t, s] = path_p[t]
+            for k, o in zip(idx, offs):
+                pos[t, k] = path_p[t] + R @ o
+    return dataclasses.replace(tg, pos=pos, foot_rot=frot), anchors, feet_plan, soles_plan
+
+
+CROUCH_M = 0.02         # balance mode, stepping clips: pelvis this far below its straight-leg height [m]
+KNEE_SHARE = 0.5        # knee targets move by this fraction of the pelvis shift
+
+
+def crouch(rob: LoadedRobot, tg: Targets, depth_m: float | None = None) -> tuple[Targets, np.ndarray]:
+    """Targets of a crouched walk at constant pelvis height: every upper-body keypoint target is
+    shifted vertically (``dz`` per frame, knees by ``KNEE_SHARE * dz``, feet untouched) so that
+    the pelvis target sits ``depth_m`` below the robot's straight-leg pelvis height.
+
+    Small servo humanoids walk with bent knees at a constant height: the human pelvis bob
+    (15-40 mm at robot scale) otherwise drives both knees at the leg speed bound in every step,
+    the straight stance knee cannot absorb the servo sag, and the cart-table model (constant COM
+    height) does not hold.  Returns (targets, dz (T,) [m])."""
+    import dataclasses
+
+    depth = CROUCH_M if depth_m is None else depth_m
+    names = tg.names
+    root = names.index(rob.cfg.root_keypoint)
+    ankles = [names.index(n) for n in ("L_ankle", "R_ankle") if n in names]
+    sole_z = float(np.mean([rob.rest.pos[k, 2] for k in ankles])) - rob.rest.ankle_height if ankles else 0.0
+    z_target = float(rob.rest.pos[root, 2] - sole_z) - depth
+    dz = z_target - tg.pos[:, root, 2]
+    pos = tg.pos.copy()
+    for k, n in enumerate(names):
+        if n.endswith(("_ankle", "_foot")):
+            continue
+        pos[:, k, 2] += (KNEE_SHARE if n.endswith("_knee") else 1.0) * dz
+    return dataclasses.replace(tg, pos=pos), dz

@@ -126,6 +126,8 @@ def support_halfplanes(rob: LoadedRobot, feet: np.ndarray, soles: np.ndarray, co
 COM_WEIGHT = 2000.0     # COM tracking weight in the balance re-solve [1/m^2] (pelvis keypoint: 10)
 SINGLE_MARGIN_M = 0.03  # COM margin in single support [m] (foot half-width 0.039: COM within 9 mm of the centre)
 CENTRE_WEIGHT = 0.0     # pull of the planned COM to the stance-foot centre in single support (measured: 10, 100 worse)
+FOOTHOLD_ITERATIONS = 3  # footholds re-planned from the solution while a stance sole misses its foothold ...
+FOOTHOLD_TOL_M = 0.005   # ... by more than this [m]
 QP_ACC_WEIGHT = 0.1     # COM acceleration penalty of the preview QP (slow, early weight shifts: the
                         # lateral rocking mode of the position-servo stance is ~2 Hz, damping ratio ~0.4)
 
@@ -144,24 +146,46 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     x0 = np.concatenate([res["base_pos"], np.zeros((T, 3)), res["q"]], axis=1)
     kp0, feet0, soles0, com0 = _eval(rob, x0, res["base_quat"])
     zc = float(np.mean(com0[:, 2]))
+    foot_anchors = None
+    feet_p, soles_p = feet0, soles0
+    crouch_dz = np.zeros(T)
+    stepping = bool((tg.contact.sum(axis=1) == 1).any())
+    if gait.CROUCH_M > 0 and stepping:     # stepping: a crouched walk at constant height
+        tg, crouch_dz = gait.crouch(rob, tg)
+    tg_steps = tg
     plan = support_phases(tg.contact, fps)
-    A, b = support_halfplanes(rob, feet0, soles0, plan, cfg.balance.margin_m)
     single = plan.sum(axis=1) == 1
-    Ac, bc = support_halfplanes(rob, feet0, soles0, plan, cfg.balance.margin_m)
-    Ac2, bc2 = support_halfplanes(rob, feet0, soles0, plan, SINGLE_MARGIN_M)
-    Ac = [Ac2[t] if single[t] else Ac[t] for t in range(T)]
-    bc = [bc2[t] if single[t] else bc[t] for t in range(T)]
-    centre = np.full((T, 2), np.nan)     # single support (planned): the COM settles over the foot centre
-    for t in np.flatnonzero(single):
-        centre[t] = soles0[t, 0 if plan[t, 0] else 1, :2]
-    c_star, slack = com_qp(com0[:, :2], A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
-                           c_target=centre, target_weight=CENTRE_WEIGHT)
-    if np.abs(c_star - com0[:, :2]).max() < 1e-3:      # already balanced: keep the per-frame solution
-        out = _copy(res)
-    else:
+    kp_s, feet_s, soles_s = kp0, feet0, soles0       # the solution the footholds are taken from
+    foothold_moves = []
+    for it in range(FOOTHOLD_ITERATIONS if gait.FOOTSTEPS and stepping else 1):
+        if gait.FOOTSTEPS:
+            tg, foot_anchors, feet_p, soles_p = gait.plan_footsteps(rob, tg_steps, kp_s, feet_s, soles_s)
+        A, b = support_halfplanes(rob, feet_p, soles_p, plan, cfg.balance.margin_m)
+        Ac2, bc2 = support_halfplanes(rob, feet_p, soles_p, plan, SINGLE_MARGIN_M)
+        Ac = [Ac2[t] if single[t] else A[t] for t in range(T)]
+        bc = [bc2[t] if single[t] else b[t] for t in range(T)]
+        centre = np.full((T, 2), np.nan)     # single support (planned): the COM settles over the foot centre
+        for t in np.flatnonzero(single):
+            centre[t] = soles_p[t, 0 if plan[t, 0] else 1, :2]
+        c_star, slack = com_qp(com0[:, :2], A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
+                               c_target=centre, target_weight=CENTRE_WEIGHT)
+        if it == 0 and np.abs(c_star - com0[:, :2]).max() < 1e-3 and not stepping:
+            out = _copy(res)                 # already balanced: keep the per-frame solution
+            break
         targets = np.concatenate([c_star, np.full((T, 1), COM_WEIGHT)], axis=1)
         out = solve_frames(rob, tg, fps, keep_going=keep_going, skip=skip, com_targets=targets,
-                           clearance=swing_clearance(tg.contact), dq_max=balance_speed_bounds(rob, fps))
+                           clearance=swing_clearance(tg.contact), dq_max=balance_speed_bounds(rob, fps, tg.contact),
+                           foot_anchors=foot_anchors)
+        x1 = np.concatenate([out["base_pos"], np.zeros((T, 3)), out["q"]], axis=1)
+        kp1, feet1, soles1, com1 = _eval(rob, x1, out["base_quat"])
+        on = tg.contact
+        move = float(np.linalg.norm(soles1[:, :, :2] - soles_p[:, :, :2], axis=2)[on].max(initial=0.0))
+        foothold_moves.append(round(move * 1000, 1))
+        if move < FOOTHOLD_TOL_M:
+            break
+        # a foot that could not reach its foothold landed elsewhere: plan the COM over where the
+        # feet really are (reachable by construction) and solve again
+        kp_s, feet_s, soles_s = kp1, feet1, soles1
     x1 = np.concatenate([out["base_pos"], np.zeros((T, 3)), out["q"]], axis=1)
     kp1, feet1, soles1, com1 = _eval(rob, x1, out["base_quat"])
     com_miss = np.linalg.norm(com1[:, :2] - c_star, axis=1)     # COM plan not achieved by the IK [m]
@@ -169,7 +193,10 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     if cfg.balance.sag_compensation:
         from retarget.compliance import offset_summary, sag_offsets
 
-        off = sag_offsets(rob, out["q"], out["base_pos"], out["base_quat"], tg.contact)
+        # the load follows the plan: on the stance foot until the COM has moved (support_phases),
+        # not from the swing foot's touch-down (measured: the stance leg then sags at every landing,
+        # the robot rolls 2 deg onto the new foot's edge)
+        off = sag_offsets(rob, out["q"], out["base_pos"], out["base_quat"], plan)
         out["q_planned"] = out["q"].copy()
         q_cmd = np.clip(out["q"] + off, rob.lower, rob.upper)
         step = cfg.max_speed_rad_s / fps            # the streamed targets keep the servo speed bound
@@ -188,6 +215,8 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
             "joint_change_max_rad": round(float(np.abs(out["q"] - res["q"]).max()), 4),
             "keypoint_error_median_mm_before": round(float(np.median(np.linalg.norm(kp0 - tg_ref.pos, axis=2))) * 1000, 2),
             "keypoint_error_median_mm_after": round(float(np.median(np.linalg.norm(kp1 - tg_ref.pos, axis=2))) * 1000, 2),
+            "crouch_mm_mean": round(float(-np.mean(crouch_dz)) * 1000, 1),   # pelvis lowered vs the human's (stepping)
+            "foothold_moves_mm": foothold_moves,   # per planning iteration: worst stance sole off its foothold
         },
         "support": {"com_margin_min_mm_before": nanmin(com_m0), "com_margin_min_mm_after": nanmin(com_m1),
                     "zmp_margin_min_mm_before": nanmin(zmp_m0), "zmp_margin_min_mm_after": nanmin(zmp_m1),
