@@ -196,19 +196,22 @@ def _main(args) -> int:
 def _part_control(args, bundle, log) -> dict:
     from parco.eval import part_control as PC
     from parco.eval.part_classifier import PartClassifier
-    from parco.eval.sources import CheckpointGenerator
+    from parco.eval.sources import CheckpointGenerator, VQReconSource
 
     clf = PartClassifier.load(args.classifier)
     gen = CheckpointGenerator(bundle)
+    vq = VQReconSource(bundle).reconstruct
     test = PC.load_labelled_clips(args.dataset, args.split, args.dataset_kind)
     out: dict = {}
     if args.part_accuracy:
         held = [c for c in test if c.heldout] or test
-        for label, clips, g in (("real_heldout", held, None), ("generated_heldout", held, gen.generate),
-                                ("real_test", test, None), ("generated_test", test, gen.generate)):
+        # vq_heldout: the same prompts' real motions through the VQ-VAE (the ceiling of any model on it)
+        for label, clips, g, rec in (("real_heldout", held, None, None), ("vq_heldout", held, None, vq),
+                                     ("generated_heldout", held, gen.generate, None),
+                                     ("real_test", test, None, None), ("generated_test", test, gen.generate, None)):
             t0 = time.time()
             out.setdefault("part_accuracy", {})[label] = r = PC.part_accuracy(clf, clips, g, seed=args.seed,
-                                                                             max_prompts=400)
+                                                                             max_prompts=400, reconstruct=rec)
             print(f"part accuracy [{label}]: parts {r['part_accuracy']:.3f}, active parts "
                   f"{r['active_part_accuracy']:.3f}, whole prompts {r['prompt_accuracy']:.3f}, "
                   f"action recall {r['action_recall']:.3f} ({r['prompts']} prompts, {time.time() - t0:.0f} s)")

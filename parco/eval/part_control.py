@@ -116,14 +116,16 @@ def _aggregate(scores: list[dict]) -> dict:
 
 
 def part_accuracy(classifier, clips: Sequence[LabelledClip], generate: Generate | None, *,
-                  all_texts: bool = True, max_prompts: int | None = None, seed: int = 0) -> dict:
-    """Part accuracy of generated motions (``generate``) or, with ``generate=None``, of the real clips."""
+                  all_texts: bool = True, max_prompts: int | None = None, seed: int = 0,
+                  reconstruct: Callable[[np.ndarray], np.ndarray] | None = None) -> dict:
+    """Part accuracy of generated motions (``generate``) or, with ``generate=None``, of the real clips
+    (passed through ``reconstruct`` when given, e.g. a VQ-VAE round trip: the tokeniser's ceiling)."""
     rng = np.random.default_rng(seed)
     prompts = [(c, t) for c in clips for t in (c.texts if all_texts else c.texts[:1])]
     if max_prompts is not None and len(prompts) > max_prompts:
         prompts = [prompts[i] for i in sorted(rng.choice(len(prompts), max_prompts, replace=False))]
     if generate is None:
-        motions = [c.motion for c, _ in prompts]
+        motions = [c.motion if reconstruct is None else reconstruct(c.motion) for c, _ in prompts]
     else:
         motions = generate([t for _, t in prompts], rng)
     scores, examples = [], []

@@ -50,6 +50,16 @@ def test_classifier_learns_parts_and_actions(setup):
     assert real["part_accuracy"] > 0.9 and real["active_part_accuracy"] > 0.85, real
 
 
+def test_part_accuracy_reconstruct_passes_the_real_motions_through(setup):
+    root, clf, _ = setup
+    test = load_labelled_clips(root, "test")
+    real = part_accuracy(clf, test, None)
+    same = part_accuracy(clf, test, None, reconstruct=lambda m: m.copy())
+    still = part_accuracy(clf, test, None, reconstruct=lambda m: np.repeat(m[:1], len(m), axis=0))
+    assert same["part_accuracy"] == real["part_accuracy"]
+    assert still["active_part_accuracy"] < real["active_part_accuracy"] - 0.3   # a frozen pose loses the limb actions
+
+
 def test_part_accuracy_of_a_side_blind_generator_drops(setup):
     root, clf, _ = setup
     test = load_labelled_clips(root, "test")
