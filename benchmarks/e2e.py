@@ -36,7 +36,7 @@ def one_run(text: str, length: str, seed: int, out: Path, stream: str, cleanup: 
         last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
         times["failed"] = last
     for line in proc.stdout.splitlines():
-        m = re.match(r"\s+(\w+)\s+([\d.]+) s", line)
+        m = re.match(r"\s+(\w+)\s+(?:FAILED after\s+)?([\d.]+) s", line)   # a failed stage's time counts too
         if m and m.group(1) in STAGES:
             times[m.group(1)] = float(m.group(2))
         f = re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)

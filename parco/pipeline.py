@@ -194,12 +194,12 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         dev = quality.get("deviation", {})
         sup = quality.get("support", {})
         parts = [f"{traj.n_frames} frames on {traj.robot} ({quality.get('mode', '?')})"]
-        if "keypoint_error_median_mm_after" in dev:
+        if isinstance(dev.get("keypoint_error_median_mm_after"), (int, float)):
             parts.append(f"keypoint error median {dev['keypoint_error_median_mm_after']:.1f} mm")
         retime = quality.get("retime_factor")
         if isinstance(retime, (int, float)) and retime > 1.0:
             parts.append(f"slowed x{retime:.2f} for balance")
-        if "zmp_margin_min_mm_after" in sup:
+        if isinstance(sup.get("zmp_margin_min_mm_after"), (int, float)):    # None on a clip without support
             parts.append(f"min ZMP margin {sup['zmp_margin_min_mm_after']:.0f} mm")
         verdict = str(q.get("verdict", "")).split(":")[0]
         if verdict:
