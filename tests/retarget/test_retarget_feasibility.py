@@ -10,7 +10,8 @@ from retarget.api import retarget_motion
 from retarget.robot_model import load_robot
 from retarget.robots import default_robot
 from retarget.synthetic import synthetic_clip
-from retarget.gait import balance_speed_bounds, flat_feet, support_phases, swing_clearance
+from retarget.gait import (SWING_TARGET_M, balance_speed_bounds, crouch, flat_feet, plan_footsteps, support_phases,
+                           swing_clearance, swing_lift)
 from retarget.retime import DS_MIN_S, MAX_RETIME, STEP_RETIME, ground_flight, resample, time_warp
 
 FPS = 20.0
@@ -89,6 +90,77 @@ def test_leg_speed_bound_and_flat_feet():
     assert np.array_equal(flat.pos[:, others], tg.pos[:, others])
 
 
+def test_swing_lift_lands_without_vertical_speed():
+    s = np.linspace(0, 1, 201)
+    z = swing_lift(s)
+    assert z[0] == pytest.approx(0) and z[-1] == pytest.approx(0, abs=1e-12) and z[100] == pytest.approx(1)
+    slope = np.gradient(z, s)
+    assert abs(slope[0]) < 0.05 and abs(slope[-1]) < 0.05       # sin(pi s) would land at slope -pi
+
+
+def test_swing_leg_keeps_the_full_servo_bound():
+    rob = load_robot(default_robot())
+    c = _contact("3" * 4 + "1" * 6 + "3" * 4)                     # right foot swings in frames 4..9
+    dq = balance_speed_bounds(rob, FPS, c)
+    assert dq.shape == (14, rob.n)
+    full, leg = rob.cfg.max_speed_rad_s / FPS, rob.cfg.balance.leg_max_speed_rad_s / FPS
+    r_knee, l_knee = rob.joint_names.index("r_knee"), rob.joint_names.index("l_knee")
+    assert dq[4, r_knee] == pytest.approx(leg)                   # lift-off frame: the load left at t-1
+    assert np.allclose(dq[5:10, r_knee], full) and np.allclose(dq[:, l_knee], leg)
+    assert np.allclose(dq[10:, r_knee], leg)
+
+
+def _stepping_targets(rob):
+    from retarget.scaling import scale_motion
+
+    tg = scale_motion(synthetic_clip("walk", 1.0, seed=1), FPS, rob.cfg, rob.rest)
+    T = tg.pos.shape[0]
+    c = np.ones((T, 2), bool)
+    c[5:15, 1] = False                                            # right foot: stance, swing, stance
+    import dataclasses
+
+    return dataclasses.replace(tg, contact=c)
+
+
+def test_footstep_plan_holds_footholds_and_plans_a_flat_landing_swing():
+    rob = load_robot(default_robot())
+    tg = _stepping_targets(rob)
+    T = tg.pos.shape[0]
+    rng = np.random.default_rng(0)
+    soles = np.zeros((T, 2, 3))
+    soles[:, 0, :2] = [0.0, 0.05]
+    soles[:, 1, :2] = [0.0, -0.05]
+    soles[15:, 1, 0] = 0.08                                       # the right foot lands 8 cm ahead
+    soles[:, :, :2] += rng.normal(0, 0.002, (T, 2, 2))            # the per-frame solution wobbles
+    feet = np.tile(np.eye(3).reshape(-1), (T, 2, 1))
+    kp = tg.pos.copy()
+    out, anchors, feet_p, soles_p = plan_footsteps(rob, tg, kp, feet, soles)
+    assert np.all(np.isnan(anchors[5:15, 1])) and np.isfinite(anchors[:, 0]).all()
+    assert np.allclose(anchors[15:, 1], np.median(soles[15:, 1, :2], axis=0))   # one foothold per stance
+    assert np.allclose(soles_p[15:, 1, :2], anchors[15:, 1]) and np.allclose(soles_p[15:, 1, 2], 0)
+    sw = soles_p[5:15, 1]
+    assert np.all(np.diff(sw[:, 0]) > 0)                          # forward, monotone
+    assert sw[:, 2].max() == pytest.approx(SWING_TARGET_M, rel=0.05) and sw[0, 2] < 0.1 * SWING_TARGET_M
+    ka = tg.names.index("R_ankle")
+    off = out.pos[15:, ka] - soles_p[15:, 1]
+    assert np.allclose(off, off[0])                               # ankle target rigid over the foothold
+    others = [i for i, n in enumerate(tg.names) if not n.startswith(("L_ankle", "L_foot", "R_ankle", "R_foot"))]
+    assert np.array_equal(out.pos[:, others], tg.pos[:, others])
+
+
+def test_crouch_puts_the_pelvis_at_a_constant_lower_height():
+    rob = load_robot(default_robot())
+    tg = _stepping_targets(rob)
+    out, dz = crouch(rob, tg, 0.02)
+    root = tg.names.index(rob.cfg.root_keypoint)
+    assert np.ptp(out.pos[:, root, 2]) < 1e-12
+    ka, kk = tg.names.index("L_ankle"), tg.names.index("L_knee")
+    assert np.array_equal(out.pos[:, ka], tg.pos[:, ka])
+    assert np.allclose(out.pos[:, kk, 2] - tg.pos[:, kk, 2], 0.5 * dz)
+    _, dz0 = crouch(rob, tg, 0.0)
+    assert np.allclose(dz0 - dz, 0.02)
+
+
 def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
     walk = synthetic_clip("walk", 2.0, seed=3)
     traj, s = retarget_motion(walk, balance=True, quality=False)
@@ -98,6 +170,8 @@ def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
     sup = s["support"]     # the clip starts in single support, so the first frames stay short of the margin
     assert sup["com_margin_min_mm_after"] > sup["com_margin_min_mm_before"] + 10
     assert sup["zmp_margin_min_mm_after"] > sup["zmp_margin_min_mm_before"] + 40
+    dev = s["deviation"]
+    assert dev["crouch_mm_mean"] > 0 and len(dev["foothold_moves_mm"]) >= 1   # crouched, footholds planned
     _, plain = retarget_motion(walk, balance=True, retime=1.0, quality=False)
     assert plain["retime_factor"] == 1.0 and plain["frames"] == len(walk)
     with pytest.raises(Exception, match="retime"):
@@ -105,7 +179,7 @@ def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("base", [19])
+@pytest.mark.parametrize("base", [19, 5, 2])      # stepping, walking, turning
 def test_corpus_stepping_clip_passes_the_dynamic_check(base):
     from parco.corpus.build import CorpusConfig, make_base
     from sim.api import check_trajectory
