@@ -20,9 +20,14 @@ plants every stance foot and repairs the leg, leaving everything else as it was:
 2. **Lock**: each stance's ankle is held at its mean position over the stance (the skating
    foot is ahead of it at landing and behind it at lift-off, so the mean asks the leg for the
    least extra reach); the toe keeps the frame's foot length along the mean foot direction.
+   End frames whose leg cannot reach that ankle with a heel raise of at most ``height_m`` are
+   not stance (that foot has lifted off) and the mean is taken again (``_trim_to_reach``).
 3. **Two-bone IK** on the human skeleton: hip fixed, knee placed in the plane of hip, new ankle
    and the original knee (the bend direction is kept; the body's forward axis when the leg was
-   straight); thigh, shin and foot keep their per-frame lengths exactly.  A target beyond reach is
+   straight); thigh and shin keep their per-frame lengths exactly, and so does the foot outside
+   stance.  A stance foot keeps the stance's mean foot length: decoded model output has no fixed
+   bones (the foot length jitters by about +-1.5 cm from frame to frame), and a per-frame length
+   would slide the planted toe by that much.  A target beyond reach is
    pulled back along the hip -> target line to a just-bent leg (counted as ``clamped`` frames).
 4. **Blend**: the ankle correction at a stance's first/last frame fades out over ``blend_frames``
    swing frames (cosine), so lift-off and touch-down stay smooth.  Frames farther from any
@@ -167,11 +172,10 @@ def two_bone_ik(hip: np.ndarray, knee: np.ndarray, ankle_target: np.ndarray, l1:
     ``forward`` (N, 3) is the bend direction when the original leg is straight.  With ``lift``
     a target beyond reach is first raised straight up (a heel raise: the foot stays where it is
     in the horizontal plane) when that brings it within reach.  Returns (knee, ankle, clamped
-    mask: the target was out of reach)."""
+    mask: the target, raised if ``lift``, was out of reach)."""
     lo = np.abs(l1 - l2) * 1.0001 + 1e-9
     hi = (l1 + l2) * 0.9999
     d = np.linalg.norm(ankle_target - hip, axis=-1)
-    clamped = (d > hi) | (d < lo)
     if lift:
         up = SMPL22.up_axis
         flat = [a for a in range(3) if a != up]
@@ -181,6 +185,7 @@ def two_bone_ik(hip: np.ndarray, knee: np.ndarray, ankle_target: np.ndarray, l1:
         ankle_target[raise_, up] = hip[raise_, up] - np.sqrt(hi[raise_] ** 2 - horiz[raise_] ** 2)
     v = ankle_target - hip
     d = np.linalg.norm(v, axis=-1)
+    clamped = (d > hi) | (d < lo)
     dc = np.clip(d, lo, hi)
     u = v / np.maximum(d, 1e-12)[:, None]
     ankle = hip + u * dc[:, None]
@@ -211,6 +216,34 @@ def _blend_weights(n: int) -> np.ndarray:
     return 0.5 * (1.0 + np.cos(np.pi * k / (n + 1)))
 
 
+def _trim_to_reach(j0: np.ndarray, leg: tuple[int, int, int], a: int, b: int,
+                   cfg: CleanupConfig) -> tuple[int, int] | None:
+    """The stance [a, b) without its end frames whose leg cannot reach the locked ankle with a
+    heel raise of at most ``height_m`` (that foot has lifted off); None when too little is left."""
+    hip, knee, ankle = leg
+    up = SMPL22.up_axis
+    flat = [k for k in range(3) if k != up]
+    for _ in range(8):
+        if b - a < cfg.min_stance_frames:
+            return None
+        anchor = j0[a:b, ankle].mean(axis=0)
+        reach = 0.9999 * (np.linalg.norm(j0[a:b, knee] - j0[a:b, hip], axis=-1)
+                          + np.linalg.norm(j0[a:b, ankle] - j0[a:b, knee], axis=-1))
+        horiz = np.linalg.norm(j0[a:b, hip][:, flat] - anchor[flat], axis=-1)
+        low = j0[a:b, hip, up] - np.sqrt(np.maximum(reach ** 2 - horiz ** 2, 0.0))   # lowest reachable ankle
+        bad = (horiz >= reach) | (low - anchor[up] > cfg.height_m)
+        if not bad.any():
+            break
+        a0, b0 = a, b
+        while a < b and bad[a - a0]:
+            a += 1
+        while b > a and bad[b - 1 - a0]:
+            b -= 1
+        if (a, b) == (a0, b0):     # out of reach mid-stance only: keep it (clamped)
+            break
+    return (a, b) if b - a >= cfg.min_stance_frames else None
+
+
 def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
     """Plant the stance feet of an SMPL-22 ``HumanMotion``; returns (cleaned motion, ``CleanupReport``)."""
     from parco.motion import HumanMotion
@@ -228,11 +261,15 @@ def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
     changed = np.zeros(T, bool)
     for s, side in enumerate(SIDES):
         hip, knee, ankle, toe = _leg(side)
-        runs = _runs(stance[:, s])
+        runs = [r for r in (_trim_to_reach(j0, (hip, knee, ankle), a, b, cfg) for a, b in _runs(stance[:, s])) if r]
+        stance[:, s] = False
+        for a, b in runs:
+            stance[a:b, s] = True
         if not runs:
             continue
         target = j0[:, ankle].copy()
         foot_dir = j0[:, toe] - j0[:, ankle]
+        foot_len = np.linalg.norm(foot_dir, axis=-1)
         locked = np.zeros(T, bool)
         offset = np.zeros((T, 3))
         weight = np.zeros(T)
@@ -241,6 +278,7 @@ def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
             fd = (j0[a:b, toe] - j0[a:b, ankle]).mean(axis=0)
             target[a:b] = anchor
             foot_dir[a:b] = fd / max(np.linalg.norm(fd), 1e-12)
+            foot_len[a:b] = foot_len[a:b].mean()
             locked[a:b] = True
             # fade the landing / lift-off corrections into the neighbouring swing frames
             w = _blend_weights(cfg.blend_frames)
@@ -255,7 +293,7 @@ def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
         idx = np.flatnonzero(touched)
         l1 = np.linalg.norm(j0[idx, knee] - j0[idx, hip], axis=-1)
         l2 = np.linalg.norm(j0[idx, ankle] - j0[idx, knee], axis=-1)
-        l3 = np.linalg.norm(j0[idx, toe] - j0[idx, ankle], axis=-1)
+        l3 = foot_len[idx]
         new_knee, new_ankle, clamped = two_bone_ik(j0[idx, hip], j0[idx, knee], target[idx], l1, l2, fwd[idx],
                                                    lift=True)
         # toe: the frame's foot length towards the locked toe (stance; a raised heel pitches the foot
@@ -263,7 +301,8 @@ def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
         toe_at = target[idx] + l3[:, None] * foot_dir[idx]
         pivot = toe_at - new_ankle
         pivot /= np.maximum(np.linalg.norm(pivot, axis=-1, keepdims=True), 1e-12)
-        dirs = np.where(locked[idx, None], pivot, (j0[idx, toe] - j0[idx, ankle]) / np.maximum(l3, 1e-12)[:, None])
+        dirs = np.where(locked[idx, None], pivot,
+                        (j0[idx, toe] - j0[idx, ankle]) / np.maximum(l3, 1e-12)[:, None])
         out[idx, knee] = new_knee
         out[idx, ankle] = new_ankle
         out[idx, toe] = new_ankle + l3[:, None] * dirs

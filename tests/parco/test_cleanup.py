@@ -201,3 +201,23 @@ def test_non_smpl_motion_is_refused_with_a_bridge_error():
     with pytest.raises(CleanupError, match="SMPL-22") as exc:
         clean_foot_contacts(kit)
     assert isinstance(exc.value, BridgeError)
+
+
+def test_jittering_foot_length_does_not_slide_the_planted_toe():
+    """Decoded model output has no fixed bones: the stance foot keeps its mean length so the toe stays."""
+    skating, truth = _walk(drift=0.02)
+    rng = np.random.default_rng(1)
+    for _hip, _knee, ankle, toe in LEG_IDX.values():
+        skating[:, toe] = skating[:, ankle] + (skating[:, toe] - skating[:, ankle]) * rng.uniform(0.9, 1.1, (T, 1))
+    cleaned, rep = clean_foot_contacts(_motion(skating, truth))
+    lengths0, lengths1 = SMPL22.bone_lengths(skating), SMPL22.bone_lengths(cleaned.joints)
+    for s, (hip, knee, ankle, toe) in enumerate(LEG_IDX.values()):
+        np.testing.assert_allclose(lengths1[:, [knee, ankle]], lengths0[:, [knee, ankle]], atol=1e-12)
+        st = truth[:, s]
+        np.testing.assert_allclose(lengths1[~st, toe], lengths0[~st, toe], atol=1e-12)
+        edges = np.flatnonzero(np.diff(np.r_[0, st.astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2]):
+            np.testing.assert_allclose(lengths1[a:b, toe], lengths0[a:b, toe].mean(), atol=1e-12)
+            np.testing.assert_allclose(cleaned.joints[a:b, toe], cleaned.joints[a, toe][None].repeat(b - a, 0),
+                                       atol=1e-9)
+    assert rep.skate_after_m_s < 1e-6
