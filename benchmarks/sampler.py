@@ -32,7 +32,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402  (after the OpenMP setting)
 
 from parco.config import TransformerConfig, VQConfig  # noqa: E402
-from parco.sampling import inference_copy, sample  # noqa: E402
+from parco.sampling import PRECISIONS, decode_plan, sample  # noqa: E402
 from parco.transformer import ParCoTransformer  # noqa: E402
 from parco.vqvae import ParCoVQVAE  # noqa: E402
 
@@ -84,23 +84,27 @@ def main() -> None:
           f"load average {os.getloadavg()[0]:.2f} (other processes share the CPU)")
     print(f"transformer: {counts['total']:,} = {counts['trainable']:,} trainable + {counts['fixed']:,} fixed pos values")
     print(f"VQ-VAEs: {vqc['learnable']:,} learnable + {vqc['codebook']:,} codebook values")
-    bf16 = inference_copy(model, torch.bfloat16)
+    for precision in PRECISIONS:   # build (and cache) every plan before timing
+        decode_plan(model, precision)
     rows = []
     for B in (int(b) for b in args.batches.split(",")):
         cond = torch.randn(B, cfg.cond_dim)
         t_ref, c_ref, ref = timed(lambda: reference_sample(model, cond, n), 1 if B > 1 else args.repeats, warmup=B == 1)
         rows.append(("full recompute fp32", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb()))
-        for name, m in (("KV cache fp32", model), ("KV cache bf16 weights", bf16)):
-            t, c, res = timed(lambda: sample(m, cond, greedy=True, max_tokens=n, min_tokens=n), args.repeats)
-            rows.append((name, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb()))
+        for precision in PRECISIONS:
+            t, c, res = timed(lambda: sample(model, cond, greedy=True, max_tokens=n, min_tokens=n,
+                                             precision=precision), args.repeats)
+            rows.append((f"KV cache {precision}", B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)),
+                         peak_rss_mb()))
     print()
     print(f"{'sampler':<24}{'B':>4}{'s/batch':>10}{'s/motion':>10}{'speed-up':>10}{'CPU s/mot':>11}"
           f"{'CPU spd-up':>11}{'tokens/s':>10}{'tokens==ref':>13}{'peak RSS MB':>13}")
     for name, B, t, c, t_ref, c_ref, same, rss in rows:
         print(f"{name:<24}{B:>4}{t:>10.3f}{t / B:>10.4f}{t_ref / t:>9.2f}x{c / B:>11.4f}{c_ref / c:>10.2f}x"
               f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}")
-    print(f"\npeak RSS is the process maximum so far (it holds the fp32 and the bf16 copy of the weights, "
-          f"{4 * counts['trainable'] / 2**20:.0f} + ~{2 * counts['trainable'] / 2**20:.0f} MB); "
+    print(f"\npeak RSS is the process maximum so far (it holds the fp32 weights and the bf16 and int8 plan copies, "
+          f"{4 * counts['trainable'] / 2**20:.0f} + ~{2 * counts['trainable'] / 2**20:.0f} + "
+          f"~{counts['trainable'] / 2**20:.0f} MB); "
           f"tokens/s counts part tokens ({cfg.n_parts} per step); load average at the end "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
 

@@ -1,6 +1,6 @@
 """Model checkpoints: a directory of safetensors files plus ``config.json``; never pickled.
 
-Layout (schema ``ParcoCheckpoint/1``)::
+Layout (schema ``ParcoCheckpoint/2``)::
 
     DIR/config.json              schema, dataset, text_encoder, cond_dim, vq_config,
                                  transformer_config (the dicts that built the models,
@@ -14,6 +14,15 @@ Any of the models may be absent (a stage-1 run saves only the VQ-VAE). Every fil
 written atomically (temp file + rename); ``config.json`` is written last, so a directory
 without it is incomplete. Loading rebuilds each model from its stored config and loads
 the weights with ``strict=True``; safetensors cannot execute code.
+
+Versions: ``/2`` stores the transformer per part (``parts.{part}.*``, the module layout
+of ``parco.transformer``). ``/1`` (written until 2026-12-12) stored every transformer
+weight once with a leading part axis in canonical part order (``tok_emb`` (P, V, d),
+``blocks.i.attn.qkv.weight`` (P, 3d, d), ...). A ``/1`` directory still loads: its
+transformer state is migrated key by key (:func:`migrate_transformer_v1`: v1 key
+``K`` slice ``p`` -> ``parts.{part_p}.K``, ``tok_emb`` -> ``tok_emb.weight``), with the
+same strict key and shape check. The VQ-VAE layout is the same in both versions.
+Saving always writes ``/2``.
 """
 from __future__ import annotations
 
@@ -33,7 +42,8 @@ from parco.errors import ContractError
 from parco.transformer import ParCoTransformer
 from parco.vqvae import ParCoVQVAE
 
-SCHEMA = "ParcoCheckpoint/1"
+SCHEMA = "ParcoCheckpoint/2"
+SCHEMA_V1 = "ParcoCheckpoint/1"  # stacked transformer layout; read through migrate_transformer_v1
 
 
 @dataclass
@@ -103,18 +113,65 @@ def save_checkpoint(directory: str | Path, ckpt: Checkpoint) -> Path:
     return directory
 
 
-def _load_state(model: torch.nn.Module, path: Path) -> None:
+def _v1_key(native: str) -> tuple[str, str]:
+    """``parts.{part}.{rest}`` (v2) -> (part, v1 key of the stacked tensor)."""
+    _, part, rest = native.split(".", 2)
+    return part, "tok_emb" if rest == "tok_emb.weight" else rest
+
+
+def migrate_transformer_v1(state: dict[str, torch.Tensor], cfg: TransformerConfig,
+                           where: str | Path = "transformer state") -> dict[str, torch.Tensor]:
+    """A ``ParcoCheckpoint/1`` (stacked) transformer state dict -> the per-part ``/2`` one.
+
+    Every v1 tensor has a leading axis of ``cfg.n_parts`` in ``cfg.part_names`` order;
+    slice p becomes ``parts.{part_p}.{key}``. All missing/unexpected keys and wrong
+    shapes are reported in one ``ContractError``."""
+    with torch.device("meta"):
+        target = ParCoTransformer(cfg).state_dict()
+    order = {name: i for i, name in enumerate(cfg.part_names)}
+    expected: dict[str, tuple[int, ...]] = {}
+    for native, t in target.items():
+        expected[_v1_key(native)[1]] = (cfg.n_parts, *t.shape)
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = [f"{k} expected {list(s)} got {list(state[k].shape)}" for k, s in expected.items()
+             if k in state and tuple(state[k].shape) != s]
+    if missing or unexpected or wrong:
+        problems = [f"{title} ({len(items)}): {', '.join(items[:8])}" + (" ..." if len(items) > 8 else "")
+                    for title, items in (("missing keys", missing), ("unexpected keys", unexpected),
+                                         ("wrong shapes", wrong)) if items]
+        raise ContractError(where, f"not a {SCHEMA_V1} transformer of the stored config: " + "; ".join(problems))
+    out = {}
+    for native in target:
+        part, key = _v1_key(native)
+        out[native] = state[key][order[part]].clone()
+    return out
+
+
+def _load_state(model: torch.nn.Module, path: Path, migrate=None) -> None:
     tensors = _read_tensors(path)
+    if migrate is not None:
+        tensors = migrate(tensors, path)
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
         raise ContractError(path, f"weights do not match the stored config: {exc}") from None
 
 
+def _read_meta(path: Path) -> dict:
+    try:
+        return load_json(path, SCHEMA)
+    except ContractError as exc:
+        try:
+            return load_json(path, SCHEMA_V1)
+        except ContractError:
+            raise ContractError(path, f"{str(exc)[len(exc.path) + 2:]} (or the older {SCHEMA_V1!r})") from None
+
+
 def load_checkpoint(directory: str | Path, *, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Rebuild the models stored in ``directory``; they come back in eval mode."""
     directory = Path(directory)
-    meta = load_json(directory / "config.json", SCHEMA)
+    meta = _read_meta(directory / "config.json")
     files = set(meta.get("files", []))
     ckpt = Checkpoint(dataset=meta["dataset"], text_encoder=meta.get("text_encoder"), extra=meta.get("extra") or {})
     if meta.get("vq_config") is not None:
@@ -123,7 +180,11 @@ def load_checkpoint(directory: str | Path, *, map_location: str | torch.device =
         ckpt.vqvae.to(map_location).eval()
     if meta.get("transformer_config") is not None:
         ckpt.transformer = ParCoTransformer(TransformerConfig.from_dict(meta["transformer_config"]))
-        _load_state(ckpt.transformer, directory / "transformer.safetensors")
+        migrate = None
+        if meta["schema"] == SCHEMA_V1:
+            cfg = ckpt.transformer.cfg
+            migrate = lambda state, where: migrate_transformer_v1(state, cfg, where)  # noqa: E731
+        _load_state(ckpt.transformer, directory / "transformer.safetensors", migrate)
         ckpt.transformer.to(map_location).eval()
     if "stats.safetensors" in files:
         stats = _read_tensors(directory / "stats.safetensors")
@@ -133,4 +194,4 @@ def load_checkpoint(directory: str | Path, *, map_location: str | torch.device =
     return ckpt
 
 
-__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "SCHEMA"]
+__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "migrate_transformer_v1", "SCHEMA", "SCHEMA_V1"]

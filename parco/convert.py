@@ -17,7 +17,7 @@ causal ``attn.mask`` buffers) are regenerated and compared, not copied.
 
 Mapping: VQ keys are renamed only (``vqvae.enc_P.model.X`` -> ``parts.P.encoder.model.X``,
 ``dec`` -> ``decoder``, ``quantizer_P.codebook`` -> ``parts.P.quantizer.codebook``).
-Transformer tensors are stacked along the part axis in canonical order; the separate
+Transformer keys ``{P}_X`` go to the part's module ``parts.{P}.X'``; the separate
 ``attn.query/key/value`` become ``attn.qkv`` stacked q, k, v (the checkpoint stores them
 in key, query, value order, so order is taken from the names); ``mlp.0/2`` ->
 ``mlp.fc/proj``; ``ln_i`` / ``fuse_i.mlp.{0,2,4}`` -> ``coord.i.ln`` / ``coord.i.fuse.{0,1,2}``
@@ -107,9 +107,9 @@ def convert_vq(sd: dict[str, torch.Tensor]) -> ParCoVQVAE:
 
 # ----- transformer ----------------------------------------------------------------------
 def transformer_rules(cfg: TransformerConfig) -> list[tuple[str, list[str]]]:
-    """(native key, official key templates with ``{P}``) pairs; the native tensor is
-    ``stack_p(cat_j(official[template_j(p)]))`` along the part axis."""
-    rules = [("tok_emb", ["{P}_tok_emb.weight"]),
+    """(native key, official keys) pairs with ``{P}`` standing for the part name in both; the
+    native tensor of part P is ``cat_j(official[template_j(P)])`` along dim 0."""
+    rules = [("tok_emb.weight", ["{P}_tok_emb.weight"]),
              ("cond_emb.weight", ["{P}_cond_emb.weight"]), ("cond_emb.bias", ["{P}_cond_emb.bias"])]
     for i in range(cfg.n_layers):
         b = f"{{P}}_block_{i}"
@@ -124,7 +124,7 @@ def transformer_rules(cfg: TransformerConfig) -> list[tuple[str, list[str]]]:
                 rules.append((f"coord.{i}.ln.{w}", [f"{{P}}_ln_{i}.{w}"]))
                 rules += [(f"coord.{i}.fuse.{j}.{w}", [f"{{P}}_fuse_{i}.mlp.{2 * j}.{w}"]) for j in range(3)]
     rules += [("ln_f.weight", ["{P}_ln_f.weight"]), ("ln_f.bias", ["{P}_ln_f.bias"]), ("head.weight", ["{P}_head.weight"])]
-    return rules
+    return [("parts.{P}." + native, templates) for native, templates in rules]
 
 
 def _fixed_keys(cfg: TransformerConfig) -> dict[str, tuple[int, ...]]:
@@ -142,10 +142,10 @@ def official_transformer_shapes(cfg: TransformerConfig) -> dict[str, tuple[int, 
         native = ParCoTransformer(cfg).state_dict()
     shapes = _fixed_keys(cfg)
     for key, templates in transformer_rules(cfg):
-        shape = list(native[key].shape[1:])
-        shape[0] //= len(templates)
-        for t in templates:
-            for p in cfg.part_names:
+        for p in cfg.part_names:
+            shape = list(native[key.replace("{P}", p)].shape)
+            shape[0] //= len(templates)
+            for t in templates:
                 shapes[t.replace("{P}", p)] = tuple(shape)
     return shapes
 
@@ -178,8 +178,8 @@ def convert_transformer(sd: dict[str, torch.Tensor], n_heads: int = 16) -> ParCo
             other.append(f"{key} differs from the regenerated table (max |diff| {float((t - ref).abs().max()):.3g})")
     if other:
         raise ConvertError("transformer", other=other)
-    state = {key: torch.stack([torch.cat([sd[t.replace("{P}", p)] for t in templates], 0) for p in cfg.part_names])
-             for key, templates in transformer_rules(cfg)}
+    state = {key.replace("{P}", p): torch.cat([sd[t.replace("{P}", p)] for t in templates], 0)
+             for key, templates in transformer_rules(cfg) for p in cfg.part_names}
     model = ParCoTransformer(cfg)
     model.load_state_dict(state, strict=True)
     return model.eval()

@@ -13,6 +13,7 @@ import torch
 
 from parco.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from parco.errors import ContractError
+from parco.transformer import ParCoTransformer
 
 
 def save_bundle(path: str | Path, *, vq, mean, std, transformer=None, text_encoder: dict | None = None,
@@ -37,7 +38,7 @@ def load_bundle(path: str | Path, *, with_transformer: bool = True, need_transfo
 def load_weights_into(path: str | Path, model: torch.nn.Module) -> None:
     """Load the VQ-VAE or transformer weights stored in checkpoint ``path`` into ``model``."""
     ckpt = load_checkpoint(path)
-    source = ckpt.transformer if hasattr(model, "blocks") else ckpt.vqvae
+    source = ckpt.transformer if isinstance(model, ParCoTransformer) else ckpt.vqvae
     if source is None:
         raise ContractError(path, f"no {type(model).__name__} weights to resume from")
     model.load_state_dict(source.state_dict())

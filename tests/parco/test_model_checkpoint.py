@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from parco.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from parco.checkpoint import SCHEMA, SCHEMA_V1, Checkpoint, load_checkpoint, migrate_transformer_v1, save_checkpoint
 from parco.config import TransformerConfig, VQConfig
 from parco.errors import ContractError
 from parco.sampling import sample
@@ -67,3 +68,61 @@ def test_vq_only_checkpoint_and_error_messages(tmp_path, models):
         load_checkpoint(tmp_path / "vq")
     with pytest.raises(ContractError, match="built for 'humanml3d'"):
         save_checkpoint(tmp_path / "x", Checkpoint("kit", vqvae=vq))
+
+
+V1_DIR = Path(__file__).parent / "data" / "transformer_v1"
+
+
+def test_v1_stacked_checkpoint_migrates_to_identical_tokens_and_logits(tmp_path):
+    """``data/transformer_v1`` was written by the stacked-layout code (schema /1, every weight
+    with a leading part axis) together with its greedy/categorical tokens and logits."""
+    expected = json.loads((V1_DIR / "expected.json").read_text())
+    assert json.loads((V1_DIR / "config.json").read_text())["schema"] == SCHEMA_V1
+    ck = load_checkpoint(V1_DIR)
+    cond = torch.tensor(expected["cond"])
+    res = sample(ck.transformer, cond)
+    assert res.tokens.tolist() == expected["greedy_tokens"] and res.lengths.tolist() == expected["greedy_lengths"]
+    cat = sample(ck.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(expected["categorical_seed"]))
+    assert cat.tokens.tolist() == expected["categorical_tokens"]
+    assert cat.lengths.tolist() == expected["categorical_lengths"]
+    with torch.no_grad():
+        logits = ck.transformer(torch.tensor(expected["idx"]), cond[:2])
+    torch.testing.assert_close(logits, torch.tensor(expected["logits"]), atol=1e-5, rtol=1e-5)
+    # re-saved in the current layout: per-part keys, same weights
+    save_checkpoint(tmp_path / "v2", ck)
+    assert json.loads((tmp_path / "v2" / "config.json").read_text())["schema"] == SCHEMA
+    again = load_checkpoint(tmp_path / "v2")
+    assert all(torch.equal(a, b) for a, b in zip(again.transformer.state_dict().values(),
+                                                   ck.transformer.state_dict().values()))
+    assert torch.equal(sample(again.transformer, cond).tokens, res.tokens)
+
+
+def test_v1_migration_is_explicit_and_strict():
+    cfg = TransformerConfig.preset("tiny", cond_dim=8, parts="uplow")
+    model = ParCoTransformer(cfg)
+    native = model.state_dict()
+    # the v1 layout written out by hand: each stacked tensor holds the parts in canonical order
+    v1 = {"tok_emb": torch.stack([native[f"parts.{p}.tok_emb.weight"] for p in cfg.part_names])}
+    for key in native:
+        if key.startswith("parts.Upper.") and key != "parts.Upper.tok_emb.weight":
+            rest = key[len("parts.Upper."):]
+            v1[rest] = torch.stack([native[f"parts.{p}.{rest}"] for p in cfg.part_names])
+    migrated = migrate_transformer_v1(v1, cfg)
+    assert migrated.keys() == native.keys() and all(torch.equal(migrated[k], native[k]) for k in native)
+    assert torch.equal(migrated["parts.Lower.blocks.2.attn.qkv.weight"], v1["blocks.2.attn.qkv.weight"][1])
+    bad = dict(v1)
+    del bad["head.weight"]
+    bad["blocks.0.ln1.weight"] = bad["blocks.0.ln1.weight"][:1]
+    bad["extra.thing"] = torch.zeros(1)
+    with pytest.raises(ContractError, match=r"missing keys \(1\): head.weight; unexpected keys \(1\): extra.thing; "
+                                            r"wrong shapes \(1\): blocks.0.ln1.weight expected \[2, 32\] got \[1, 32\]"):
+        migrate_transformer_v1(bad, cfg, "old.safetensors")
+
+
+def test_shipped_default_checkpoint_is_current_layout():
+    from parco.model_zoo import DEFAULT_DIR
+
+    meta = json.loads((DEFAULT_DIR / "config.json").read_text())
+    assert meta["schema"] == SCHEMA
+    ck = load_checkpoint(DEFAULT_DIR)
+    assert list(ck.transformer.parts) == list(ck.transformer.cfg.part_names)

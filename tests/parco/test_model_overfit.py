@@ -4,7 +4,7 @@ A minimal stage-2 loop with the official target construction (reference §4.5): 
 the codes, then End, then Pad up to 51; input = the first 50 ids (the model sees
 [cond, ids 0..49]); cross-entropy over 51 positions ignoring Pad, averaged per sample,
 summed over parts. Masking (pkeep) and dropout are off so the test is short. The
-bf16 weight mode must reproduce the memorised greedy tokens. The
+bf16 and int8 weight modes must reproduce the memorised greedy tokens. The
 conditions are fixed random 384-d vectors standing in for four MiniLM text features.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from parco.config import TransformerConfig
-from parco.sampling import inference_copy, sample
+from parco.sampling import sample
 from parco.transformer import ParCoTransformer
 
 
@@ -57,8 +57,9 @@ def test_tiny_preset_memorises_four_pairs():
                     solved_at = it
                     break
         assert solved_at is not None, f"not memorised after 600 steps (loss {float(loss):.3f})"
-        # the bf16 weight mode keeps the greedy tokens of this trained model
-        fast = sample(inference_copy(model, torch.bfloat16), cond)
-        assert torch.equal(fast.tokens, res.tokens) and torch.equal(fast.lengths, res.lengths)
+        # the reduced-precision weight modes keep the greedy tokens of this trained model
+        for precision in ("bf16", "int8"):
+            fast = sample(model, cond, precision=precision)
+            assert torch.equal(fast.tokens, res.tokens) and torch.equal(fast.lengths, res.lengths), precision
     finally:
         torch.set_num_threads(n_threads)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from parco.config import TransformerConfig
-from parco.sampling import OFFICIAL_EMPTY_CODE, inference_copy, sample
+from parco.sampling import OFFICIAL_EMPTY_CODE, decode_plan, sample
 from parco.transformer import ParCoTransformer
 
 COND = 8
@@ -20,7 +20,7 @@ def model():
     m = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()
     with torch.no_grad():
         for p in m.parameters():
-            if p.ndim >= 3:
+            if p.ndim >= 2:
                 p.normal_(0.0, 0.3)  # sharper logits than the init: End appears at varied steps
     return m
 
@@ -87,10 +87,11 @@ def test_greedy_batch_of_three_equals_three_single_runs(model):
 def test_end_at_step_zero_gives_length_zero_tensors():
     m = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()
     with torch.no_grad():                                 # head sees ones; only End's row is non-zero
-        m.ln_f.weight.zero_()
-        m.ln_f.bias.fill_(1.0)
-        m.head.weight.zero_()
-        m.head.weight[:, m.cfg.end_id] = 1.0
+        for part in m.parts.values():
+            part.ln_f.weight.zero_()
+            part.ln_f.bias.fill_(1.0)
+            part.head.weight.zero_()
+            part.head.weight[m.cfg.end_id] = 1.0
     res = sample(m, torch.randn(2, COND))
     assert res.tokens.shape == (2, 6, 0) and res.tokens.dtype == torch.long
     assert res.lengths.tolist() == [0, 0]
@@ -115,15 +116,31 @@ def test_categorical_modes(model):
         sample(model, cond, max_tokens=51)
 
 
-def test_bf16_weight_mode_keeps_the_original_and_stays_close(model):
+@pytest.mark.parametrize("precision", ["bf16", "int8"])
+def test_reduced_precision_modes_leave_the_model_alone_and_stay_close(precision):
+    torch.manual_seed(3)
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()  # official init
     cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(9))
-    fast = inference_copy(model, torch.bfloat16)
-    assert model.blocks[0].attn.qkv.weight.dtype == torch.float32
-    assert fast.blocks[0].attn.qkv.weight.dtype == torch.bfloat16
-    idx = torch.randint(0, 64, (2, 6, 5))
+    plan = decode_plan(model, precision)
+    assert model.parts["Root"].blocks[0].attn.qkv.weight.dtype == torch.float32
+    res = sample(model, cond, max_tokens=5, min_tokens=5, precision=precision, return_logits=True)
+    ref = sample(model, cond, max_tokens=5, min_tokens=5, return_logits=True)
+    assert res.tokens.shape == (2, 6, 5) and res.logits.dtype == torch.float32
+    assert float((res.logits[:, :, 0] - ref.logits[:, :, 0]).abs().max()) < 0.05 * float(ref.logits.abs().max())
+    assert decode_plan(model, precision) is plan                       # cached while the weights are unchanged
+
+
+def test_plan_is_rebuilt_when_weights_change():
+    m = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()
+    cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(2))
+    before = sample(m, cond, max_tokens=4, min_tokens=4, return_logits=True).logits
+    plan = decode_plan(m)
     with torch.no_grad():
-        ref, got = model(idx, cond), fast(idx, cond)
-    assert got.dtype == torch.float32
-    assert float((got - ref).abs().max()) < 0.05 * float(ref.abs().max())
-    res = sample(fast, cond, max_tokens=5, min_tokens=5)
-    assert res.tokens.shape == (2, 6, 5)
+        m.parts["L_Arm"].head.weight.mul_(3.0)                       # in place, like an optimiser step
+    after = sample(m, cond, max_tokens=4, min_tokens=4, return_logits=True).logits
+    assert decode_plan(m) is not plan
+    assert not torch.allclose(before[:, 5], after[:, 5])
+    with torch.no_grad():
+        torch.testing.assert_close(after[:, :, 0], m(torch.zeros(2, 6, 0, dtype=torch.long), cond)[:, :, 0])
+    with pytest.raises(ValueError, match="precision must be one of"):
+        sample(m, cond, precision="fp8")

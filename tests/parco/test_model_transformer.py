@@ -5,6 +5,8 @@ import pytest
 import torch
 
 from parco.config import ConfigError, TransformerConfig
+from parco.sampling import PRECISIONS, decode_plan
+from parco.skeleton import PARTS, UpLowPart
 from parco.transformer import ParCoTransformer
 
 
@@ -15,7 +17,7 @@ def _scaled(model, std=0.3):
     """Weights drawn larger than the N(0, 0.02) init so cross-part effects are far above rounding."""
     with torch.no_grad():
         for p in model.parameters():
-            if p.ndim >= 3:
+            if p.ndim >= 2:
                 p.normal_(0.0, std)
     return model
 
@@ -29,9 +31,24 @@ def test_paper_parameter_counts_exact():
     counts = _meta(TransformerConfig.preset("paper")).parameter_counts()
     assert counts == {"trainable": 165_974_016, "fixed": 78_336, "total": 166_052_352}
     m = _meta(TransformerConfig.preset("paper"))
-    fuse = sum(p.numel() for p in m.coord.parameters())
-    assert fuse == 6 * 13 * (1_246_464 + 512)                  # 13 fuse MLPs + pre-fuse LNs per part
-    assert sum(p.numel() for p in m.blocks.parameters()) == 6 * 14 * 789_760
+    assert list(m.parts) == [p.value for p in PARTS]            # ModuleDict keyed by BodyPart name, canonical order
+    for part in m.parts.values():                               # reference §9, per part
+        assert sum(p.numel() for p in part.coord.parameters()) == 13 * (1_246_464 + 512)  # fuse MLPs + pre-fuse LNs
+        assert sum(p.numel() for p in part.blocks.parameters()) == 14 * 789_760
+        assert part.tok_emb.weight.numel() == 131_840 and sum(p.numel() for p in part.cond_emb.parameters()) == 131_328
+        assert sum(p.numel() for p in part.ln_f.parameters()) + part.head.weight.numel() == 131_840
+
+
+def test_parts_are_modules_keyed_by_name_and_own_their_weights():
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8))
+    keys = list(model.state_dict())
+    assert all(k.startswith("parts.") for k in keys)
+    for name, part in model.parts.items():
+        own = [k for k in keys if k.startswith(f"parts.{name}.")]
+        assert len(own) == len(keys) // 6 and f"parts.{name}.coord.1.fuse.0.weight" in own
+        assert tuple(part.coord["1"].fuse[0].weight.shape) == (96, 5 * 32)
+    uplow = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8, parts="uplow"))
+    assert list(uplow.parts) == [p.value for p in UpLowPart]
 
 
 @pytest.mark.parametrize("preset, overrides, total", [
@@ -78,7 +95,7 @@ def test_information_flow_of_eq3(part):
 
 def test_without_coordination_parts_are_independent():
     model = _scaled(ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8, fuse=False))).eval()
-    assert len(model.coord) == 0
+    assert all(len(part.coord) == 0 for part in model.parts.values())
     idx = torch.randint(0, 64, (1, 6, 6))
     idx2 = idx.clone()
     idx2[0, 2, 1] = (idx[0, 2, 1] + 1) % 64
@@ -88,7 +105,8 @@ def test_without_coordination_parts_are_independent():
     assert diff[2] > 0 and torch.all(diff[[0, 1, 3, 4, 5]] == 0)
 
 
-@pytest.mark.parametrize("overrides", [{"parts": "uplow"}, {"fuse_variant": "paper"}, {"alpha": 0.5}])
+@pytest.mark.parametrize("overrides", [{}, {"parts": "uplow"}, {"fuse_variant": "paper"}, {"alpha": 0.5},
+                                       {"fuse": False}])
 def test_variants_run_and_kv_steps_match_full_forward(overrides):
     model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8, **overrides)).eval()
     P = model.cfg.n_parts
@@ -96,11 +114,16 @@ def test_variants_run_and_kv_steps_match_full_forward(overrides):
     cond = torch.randn(2, 8)
     with torch.no_grad():
         full = model(idx, cond)
-        cache = model.new_cache(2)
-        steps = [model.step(None, cond, cache)] + [model.step(idx[:, :, k:k + 1], None, cache) for k in range(3)]
-        steps.append(model.step(idx[:, :, 3:5], None, cache))       # two positions at once
-    assert full.shape == (2, P, 6, 65)
-    torch.testing.assert_close(torch.cat(steps, 2), full, atol=1e-5, rtol=1e-5)
+        for precision in PRECISIONS:
+            plan = decode_plan(model, precision)
+            cache = plan.new_cache(2)
+            steps = [plan.step(None, cond, cache, 0)] + [plan.step(idx[:, :, k], None, cache, k + 1) for k in range(5)]
+            got = torch.stack(steps, 2)
+            assert full.shape == got.shape == (2, P, 6, 65)
+            if precision == "fp32":
+                torch.testing.assert_close(got, full, atol=1e-5, rtol=1e-5)
+            else:  # reduced-precision weights: close, not exact
+                assert float((got - full).abs().max()) < 0.05 * float(full.abs().max()), precision
 
 
 def test_bad_inputs_raise_readable_errors():

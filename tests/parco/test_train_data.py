@@ -122,7 +122,7 @@ def test_trimming_all_pad_tail_leaves_loss_and_gradients_unchanged():
         model.zero_grad()
         loss, _ = t2m_loss(model(inp, cond), tgt, vocab.pad)
         loss.backward()
-        results.append((inp.shape, loss.detach(), model.tok_emb.grad.clone()))
+        results.append((inp.shape, loss.detach(), model.parts["Root"].tok_emb.weight.grad.clone()))
     (full_shape, full_loss, full_grad), (trim_shape, trim_loss, trim_grad) = results
     assert full_shape == (3, 6, 50) and trim_shape == (3, 6, 7)  # longest: 7 codes + End = 8 targets
     assert torch.allclose(full_loss, trim_loss, atol=1e-6) and torch.allclose(full_grad, trim_grad, atol=1e-6)
