@@ -144,8 +144,49 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
     return s ** 3 * (10 - 15 * s + 6 * s ** 2)
 
 
+def limit_steps(steps: list[list[tuple]], T: int, fwd_max: float | None = None,
+                lat_max: float | None = None) -> tuple[list[list[tuple]], np.ndarray]:
+    """Footholds within the robot's reach.  ``steps[s]``: foot s's stance phases
+    ``(start, end, xy, yaw)`` (human footholds at robot scale).  In touch-down order, each new
+    foothold is measured in the frame of the other foot's current foothold and clamped to
+    ``|forward| <= fwd_max``, ``|lateral| <= lat_max``; everything after it moves with it.
+    Returns the clamped steps and ``shift`` (T, 2) [m]: how far the body's targets move (linear
+    between touch-downs, so the pelvis travels with the shortened steps)."""
+    fwd_max = STEP_FWD_MAX_M if fwd_max is None else fwd_max
+    lat_max = STEP_LAT_MAX_M if lat_max is None else lat_max
+    out = [list(x) for x in steps]
+    order = sorted((st[0], s, i) for s in range(2) for i, st in enumerate(steps[s]))
+    cur: dict[int, tuple] = {}              # foot -> its planned step now
+    delta = np.zeros(2)
+    knots = [(0, np.zeros(2))]
+    for a, s, i in order:
+        a_, e_, p, yaw = steps[s][i]
+        o = cur.get(1 - s)
+        if a == 0 or o is None:
+            cur[s] = (a_, e_, p, yaw)
+            continue
+        cand = p + delta
+        R = _yaw_rot(o[3])[:2, :2]
+        v = R.T @ (cand - o[2])
+        v = np.array([np.clip(v[0], -fwd_max, fwd_max), np.clip(v[1], -lat_max, lat_max)])
+        q = o[2] + R @ v
+        delta = q - p
+        out[s][i] = (a_, e_, q, yaw)
+        cur[s] = out[s][i]
+        knots.append((a, delta.copy()))
+    kt = np.array([k[0] for k in knots], float)
+    kv = np.array([k[1] for k in knots])
+    t = np.arange(T, dtype=float)
+    shift = np.stack([np.interp(t, kt, kv[:, c]) for c in range(2)], axis=1)
+    return [[tuple(x) for x in f] for f in out], shift
+
+
+STEP_FWD_MAX_M = 0.07   # balance mode: a foothold at most this far ahead of / behind the other foot [m] ...
+STEP_LAT_MAX_M = 0.14   # ... and at most this far to its side (rest stance 0.105; leg reach ~0.10 m from a crouched hip)
+
+
 def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarray, soles: np.ndarray,
-                   swing_height_m: float | None = None):
+                   swing_height_m: float | None = None, limit: bool = True):
     """Footstep plan of the balance mode from a per-frame solution (``kp`` (T, K, 3) keypoints,
     ``feet`` (T, 2, 9) foot rotations, ``soles`` (T, 2, 3), all of that solution).
 
@@ -155,7 +196,9 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
     heading with a ``swing_height_m * swing_lift(s)`` lift, flat.  Returns ``(targets, anchors,
     feet_plan, soles_plan)``: the targets with the ankle/toe keypoints and foot headings of that
     plan, ``anchors`` (T, 2, 2) sole xy to hold on stance frames (NaN elsewhere), and the planned
-    foot rotations (T, 2, 9) and soles (T, 2, 3) (the support polygons of the COM plan).
+    foot rotations (T, 2, 9) and soles (T, 2, 3) (the support polygons of the COM plan), and
+    ``shift`` (T, 2): how far ``limit_steps`` moved the body (the upper-body keypoint targets are
+    moved by it; the caller moves its COM reference too).
 
     A walking engineer's order: footholds first, the COM planned over them, the IK holds both.
     Without it the COM-tracking re-solve moves the stance feet 20-35 mm (the shifted pelvis
@@ -169,17 +212,27 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
     anchors = np.full((T, 2, 2), np.nan)
     feet_plan = feet.copy()
     soles_plan = soles.copy()
-    for s, side in enumerate(("L", "R")):
-        idx = [tg.names.index(n) for n in (f"{side}_ankle", f"{side}_foot") if n in tg.names]
-        runs = _stance_runs(tg.contact[:, s])
-        if not runs:
-            continue
+    all_steps = []
+    for s in range(2):
         steps = []
-        for a, e in runs:
+        for a, e in _stance_runs(tg.contact[:, s]):
             p = np.median(soles[a:e, s, :2], axis=0)
             hx = feet[a:e, s, [0, 3]].sum(axis=0)
-            yaw = float(np.arctan2(hx[1], hx[0]))
-            steps.append((a, e, p, yaw))
+            steps.append((a, e, p, float(np.arctan2(hx[1], hx[0]))))
+        all_steps.append(steps)
+    shift = np.zeros((T, 2))
+    if limit:
+        all_steps, shift = limit_steps(all_steps, T)
+        feet_idx = {tg.names.index(f"{sd}_{k}") for sd in ("L", "R") for k in ("ankle", "foot")
+                    if f"{sd}_{k}" in tg.names}
+        for k in range(len(tg.names)):
+            if k not in feet_idx:
+                pos[:, k, :2] += shift
+    for s, side in enumerate(("L", "R")):
+        idx = [tg.names.index(n) for n in (f"{side}_ankle", f"{side}_foot") if n in tg.names]
+        steps = all_steps[s]
+        if not steps:
+            continue
         # keypoint offsets from the sole in a yaw-only foot frame (from the solution's stance frames)
         st = np.flatnonzero(tg.contact[:, s])
         offs = []
@@ -196,7 +249,7 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
             path_p[a:e, :2], path_yaw[a:e] = p, yaw
             anchors[a:e, s] = p
             if i == 0:               # before the first stance: hold that footstep's heading, keep xy
-                path_p[:a, :2] = soles[:a, s, :2]
+                path_p[:a, :2] = soles[:a, s, :2] + shift[:a]
                 path_yaw[:a] = yaw
             if i + 1 < len(steps):
                 b, _, p1, yaw1 = steps[i + 1]
@@ -208,7 +261,7 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
                 path_p[e:b, 2] = h * swing_lift(sgrid)
                 path_yaw[e:b] = yaw + w * dyaw
             else:                    # after the last stance: keep the solution's path
-                path_p[e:, :2] = soles[e:, s, :2]
+                path_p[e:, :2] = soles[e:, s, :2] + shift[e:]
                 path_p[e:, 2] = soles[e:, s, 2]
                 path_yaw[e:] = yaw
         first = steps[0][0]
@@ -220,7 +273,7 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
             soles_plan[t, s] = path_p[t]
             for k, o in zip(idx, offs):
                 pos[t, k] = path_p[t] + R @ o
-    return dataclasses.replace(tg, pos=pos, foot_rot=frot), anchors, feet_plan, soles_plan
+    return dataclasses.replace(tg, pos=pos, foot_rot=frot), anchors, feet_plan, soles_plan, shift
 
 
 CROUCH_M = 0.02         # balance mode, stepping clips: pelvis this far below its straight-leg height [m]
@@ -251,3 +304,19 @@ def crouch(rob: LoadedRobot, tg: Targets, depth_m: float | None = None) -> tuple
             continue
         pos[:, k, 2] += (KNEE_SHARE if n.endswith("_knee") else 1.0) * dz
     return dataclasses.replace(tg, pos=pos), dz
+
+
+def shift_body(tg: Targets, d: np.ndarray, knee_share: float | None = None) -> Targets:
+    """Targets with every keypoint except the feet moved horizontally by ``d`` (T, 2) [m], the knees
+    by ``knee_share * d``.  The balance pass moves the body's targets with the planned COM so that
+    the keypoint costs agree with the COM plan instead of pulling the pelvis (and through it the
+    swing leg) back towards the human's unbalanced pose."""
+    import dataclasses
+
+    share = KNEE_SHARE if knee_share is None else knee_share
+    pos = tg.pos.copy()
+    for k, n in enumerate(tg.names):
+        if n.endswith(("_ankle", "_foot")):
+            continue
+        pos[:, k, :2] += (share if n.endswith("_knee") else 1.0) * d
+    return dataclasses.replace(tg, pos=pos)

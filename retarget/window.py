@@ -125,11 +125,30 @@ def support_halfplanes(rob: LoadedRobot, feet: np.ndarray, soles: np.ndarray, co
 
 COM_WEIGHT = 2000.0     # COM tracking weight in the balance re-solve [1/m^2] (pelvis keypoint: 10)
 SINGLE_MARGIN_M = 0.03  # COM margin in single support [m] (foot half-width 0.039: COM within 9 mm of the centre)
+SHIFT_BODY = True       # stepping clips: the body's keypoint targets move with the planned COM (gait.shift_body)
+STEP_CENTRE_WEIGHT = 20.0  # stepping clips: pull of the COM to ``support_centre_path`` (the human COM path: 1)
 CENTRE_WEIGHT = 0.0     # pull of the planned COM to the stance-foot centre in single support (measured: 10, 100 worse)
 FOOTHOLD_ITERATIONS = 3  # footholds re-planned from the solution while a stance sole misses its foothold ...
 FOOTHOLD_TOL_M = 0.005   # ... by more than this [m]
 QP_ACC_WEIGHT = 0.1     # COM acceleration penalty of the preview QP (slow, early weight shifts: the
                         # lateral rocking mode of the position-servo stance is ~2 Hz, damping ratio ~0.4)
+
+
+def support_centre_path(centre: np.ndarray, single: np.ndarray) -> np.ndarray:
+    """(T, 2) COM targets of a static walk: the stance foot centre in (planned) single support
+    (``centre`` rows there), linear in time between one stance foot and the next across each double
+    support between two single supports; NaN (no target) before the first and after the last.
+    The robot carries its COM from foot to foot in double support and stands over the stance foot
+    while the other swings -- with the COM kept only just inside the polygon (the human path
+    pushed to the nearest edge) it trails 4-6 cm behind the stance foot and the swing foot cannot
+    reach a 7 cm step."""
+    out = centre.copy()
+    idx = np.flatnonzero(single)
+    for a, b in zip(idx[:-1], idx[1:]):
+        if b - a > 1:
+            w = (np.arange(a + 1, b) - a) / (b - a)
+            out[a + 1:b] = (1 - w)[:, None] * centre[a] + w[:, None] * centre[b]
+    return out
 
 
 def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any], *, keep_going: bool,
@@ -155,11 +174,13 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     tg_steps = tg
     plan = support_phases(tg.contact, fps)
     single = plan.sum(axis=1) == 1
-    kp_s, feet_s, soles_s = kp0, feet0, soles0       # the solution the footholds are taken from
+    c_ref = com0[:, :2]
+    step_shift = np.zeros((T, 2))
+    if gait.FOOTSTEPS:
+        tg, foot_anchors, feet_p, soles_p, step_shift = gait.plan_footsteps(rob, tg_steps, kp0, feet0, soles0)
+        c_ref = c_ref + step_shift        # shortened steps: the body follows its feet
     foothold_moves = []
     for it in range(FOOTHOLD_ITERATIONS if gait.FOOTSTEPS and stepping else 1):
-        if gait.FOOTSTEPS:
-            tg, foot_anchors, feet_p, soles_p = gait.plan_footsteps(rob, tg_steps, kp_s, feet_s, soles_s)
         A, b = support_halfplanes(rob, feet_p, soles_p, plan, cfg.balance.margin_m)
         Ac2, bc2 = support_halfplanes(rob, feet_p, soles_p, plan, SINGLE_MARGIN_M)
         Ac = [Ac2[t] if single[t] else A[t] for t in range(T)]
@@ -167,13 +188,17 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
         centre = np.full((T, 2), np.nan)     # single support (planned): the COM settles over the foot centre
         for t in np.flatnonzero(single):
             centre[t] = soles_p[t, 0 if plan[t, 0] else 1, :2]
-        c_star, slack = com_qp(com0[:, :2], A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
-                               c_target=centre, target_weight=CENTRE_WEIGHT)
-        if it == 0 and np.abs(c_star - com0[:, :2]).max() < 1e-3 and not stepping:
+        w_centre = CENTRE_WEIGHT
+        if gait.FOOTSTEPS and stepping:
+            centre, w_centre = support_centre_path(centre, single), STEP_CENTRE_WEIGHT
+        c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
+                               c_target=centre, target_weight=w_centre)
+        if it == 0 and np.abs(c_star - c_ref).max() < 1e-3 and not stepping:
             out = _copy(res)                 # already balanced: keep the per-frame solution
             break
         targets = np.concatenate([c_star, np.full((T, 1), COM_WEIGHT)], axis=1)
-        out = solve_frames(rob, tg, fps, keep_going=keep_going, skip=skip, com_targets=targets,
+        tg_solve = gait.shift_body(tg, c_star - c_ref) if SHIFT_BODY and stepping else tg
+        out = solve_frames(rob, tg_solve, fps, keep_going=keep_going, skip=skip, com_targets=targets,
                            clearance=swing_clearance(tg.contact), dq_max=balance_speed_bounds(rob, fps, tg.contact),
                            foot_anchors=foot_anchors)
         x1 = np.concatenate([out["base_pos"], np.zeros((T, 3)), out["q"]], axis=1)
@@ -184,8 +209,9 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
         if move < FOOTHOLD_TOL_M:
             break
         # a foot that could not reach its foothold landed elsewhere: plan the COM over where the
-        # feet really are (reachable by construction) and solve again
-        kp_s, feet_s, soles_s = kp1, feet1, soles1
+        # feet really are and solve again (same foot targets: re-planning the footholds from the
+        # landings drifts them away from the human's, 10 cm in three rounds on a turning clip)
+        feet_p, soles_p = gait.plan_footsteps(rob, tg_steps, kp1, feet1, soles1, limit=False)[2:4]
     x1 = np.concatenate([out["base_pos"], np.zeros((T, 3)), out["q"]], axis=1)
     kp1, feet1, soles1, com1 = _eval(rob, x1, out["base_quat"])
     com_miss = np.linalg.norm(com1[:, :2] - c_star, axis=1)     # COM plan not achieved by the IK [m]
@@ -216,7 +242,8 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
             "keypoint_error_median_mm_before": round(float(np.median(np.linalg.norm(kp0 - tg_ref.pos, axis=2))) * 1000, 2),
             "keypoint_error_median_mm_after": round(float(np.median(np.linalg.norm(kp1 - tg_ref.pos, axis=2))) * 1000, 2),
             "crouch_mm_mean": round(float(-np.mean(crouch_dz)) * 1000, 1),   # pelvis lowered vs the human's (stepping)
-            "foothold_moves_mm": foothold_moves,   # per planning iteration: worst stance sole off its foothold
+            "foothold_moves_mm": foothold_moves,
+            "step_shift_max_mm": round(float(np.abs(step_shift).max(initial=0)) * 1000, 1),   # body moved by shorter steps   # per planning iteration: worst stance sole off its foothold
         },
         "support": {"com_margin_min_mm_before": nanmin(com_m0), "com_margin_min_mm_after": nanmin(com_m1),
                     "zmp_margin_min_mm_before": nanmin(zmp_m0), "zmp_margin_min_mm_after": nanmin(zmp_m1),

@@ -134,7 +134,7 @@ def test_footstep_plan_holds_footholds_and_plans_a_flat_landing_swing():
     soles[:, :, :2] += rng.normal(0, 0.002, (T, 2, 2))            # the per-frame solution wobbles
     feet = np.tile(np.eye(3).reshape(-1), (T, 2, 1))
     kp = tg.pos.copy()
-    out, anchors, feet_p, soles_p = plan_footsteps(rob, tg, kp, feet, soles)
+    out, anchors, feet_p, soles_p, _ = plan_footsteps(rob, tg, kp, feet, soles, limit=False)
     assert np.all(np.isnan(anchors[5:15, 1])) and np.isfinite(anchors[:, 0]).all()
     assert np.allclose(anchors[15:, 1], np.median(soles[15:, 1, :2], axis=0))   # one foothold per stance
     assert np.allclose(soles_p[15:, 1, :2], anchors[15:, 1]) and np.allclose(soles_p[15:, 1, 2], 0)
