@@ -19,6 +19,7 @@ failing stage with a ``StageFailed`` error naming the stage.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
 import sys
 import time
@@ -87,11 +88,61 @@ def load_model(checkpoint: str | Path | None = None):
 
 
 def generate(text: str, *, seed: int | None = None, length_s: float | None = None,
-             checkpoint: str | Path | None = None, clean_feet: bool = True, robot="default"):
+             checkpoint: str | Path | None = None, clean_feet: bool = True, robot="default",
+             candidates: int = 1):
     """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
-    (``cleanup``) unless ``clean_feet=False``."""
+    (``cleanup``) unless ``clean_feet=False``.  ``candidates > 1`` samples that many in one batch
+    and returns the one ``select_candidate`` ranks first (cleaned; needs ``clean_feet``)."""
+    if candidates > 1:
+        if not clean_feet:
+            raise BridgeError("candidates > 1 ranks cleaned motions; it needs clean_feet=True")
+        return select_candidate(generate_candidates(text, candidates, seed=seed, length_s=length_s,
+                                                    checkpoint=checkpoint), robot)[1]
     motion = load_model(checkpoint).generate(text, seed=seed, length_s=length_s)
     return cleanup(motion, robot)[0] if clean_feet else motion
+
+
+MIN_CANDIDATE_S = 1.0       # a candidate shorter than this (the CLI's shortest --length) is ranked last
+
+
+def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: float | None = None,
+                        checkpoint: str | Path | None = None) -> list:
+    """``n`` raw ``HumanMotion`` samples of one prompt from one batched sampling call (seeded;
+    candidate 0 is not the single-sample result of the same seed: the batch draws its own stream)."""
+    import torch
+
+    from parco.model_zoo import PromptError, clean_prompt, length_tokens
+    from parco.sampling import sample
+
+    if n < 1:
+        raise PromptError(f"candidates must be >= 1, got {n}")
+    model = load_model(checkpoint)
+    text, _ = clean_prompt(text)
+    n_tok = length_tokens(length_s, model.fps, model.vq.cfg.rate, model.transformer.cfg.max_tokens)
+    seed = int(seed) if seed is not None else int(torch.seed() % (2 ** 31))
+    cond = model.condition(text).repeat(n, 1)
+    with torch.no_grad():
+        res = sample(model.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
+                     max_tokens=n_tok if n_tok is not None else model.transformer.cfg.max_tokens,
+                     min_tokens=n_tok or 0)
+    out = []
+    for b in range(n):
+        m = model._decode(res.decode_ids(b), text, seed)
+        out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
+    return out
+
+
+def select_candidate(motions: list, robot="default") -> tuple[int, object, object, list[float]]:
+    """Clean every candidate and pick the most physically plausible one: the lowest
+    ``CleanupReport.support_distance_m`` (mean pelvis distance from the planted feet: the
+    static-balance measure a quasi-static robot gait needs), candidates shorter than
+    ``MIN_CANDIDATE_S`` last.  Returns (index, cleaned motion, its report, every score)."""
+    cfg = cleanup_config(robot)
+    cleaned = [cleanup(m, robot, cfg=cfg) for m in motions]
+    scores = [rep.support_distance_m + (1.0 if m.duration_s < MIN_CANDIDATE_S else 0.0)
+              for m, (_, rep) in zip(motions, cleaned)]
+    i = min(range(len(scores)), key=scores.__getitem__)
+    return i, cleaned[i][0], cleaned[i][1], scores
 
 
 def cleanup_config(robot="default"):
@@ -142,12 +193,16 @@ def _slug(text: str) -> str:
 def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: str | None = "virtual",
         baud: int = 2_000_000, seed: int | None = 0, length_s: float | None = None, balance: bool = True,
         render: bool = False, checkpoint: str | Path | None = None, force: bool = False,
-        realtime: bool = True, clean_feet: bool = True,
+        realtime: bool = True, clean_feet: bool = True, candidates: int = 1,
         echo: Callable[[str], None] | None = print) -> RunResult:
     """Run every stage, writing all contracts into ``out_dir``; raise ``StageFailed`` at the first failure.
 
     ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
-    feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``."""
+    feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``.
+    ``candidates > 1``: the generate stage samples that many in one batch and the cleanup stage
+    keeps the one ``select_candidate`` ranks first (its raw form is ``motion_raw.npz``)."""
+    if candidates > 1 and not clean_feet:
+        raise BridgeError("--candidates ranks cleaned motions; drop --no-foot-cleanup or use --candidates 1")
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
     out.mkdir(parents=True, exist_ok=True)
     result = RunResult(out_dir=out)
@@ -171,6 +226,10 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     robot_spec = _robot(robot)
 
     def do_generate():
+        if candidates > 1:
+            pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint)
+            frames = "/".join(str(m.n_frames) for m in pool)
+            return pool, f"{candidates} candidates in one batch, {frames} frames", True
         motion = generate(text, seed=seed, length_s=length_s, checkpoint=checkpoint, clean_feet=False)
         path = out / ("motion_raw.npz" if clean_feet else "motion.npz")
         motion.save(path)
@@ -178,12 +237,21 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         return motion, f"{motion.n_frames} frames ({motion.duration_s:.1f} s) -> {path}", True
 
     def do_cleanup():
-        cleaned, rep = cleanup(motion, robot_spec)
+        pick = ""
+        if candidates > 1:
+            i, cleaned, rep, scores = select_candidate(motion, robot_spec)
+            motion[i].save(out / "motion_raw.npz")
+            result.files["motion_raw"] = out / "motion_raw.npz"
+            pick = (f"candidate {i} of {candidates} (support distance "
+                    + " / ".join(f"{x:.3f}" for x in scores) + " m); ")
+            result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": scores}
+        else:
+            cleaned, rep = cleanup(motion, robot_spec)
+            result.cleanup = rep.to_dict()
         path = out / "motion.npz"
         cleaned.save(path)
         result.files["motion"] = path
-        result.cleanup = rep.to_dict()
-        return cleaned, f"{rep.summary()} -> {path}", True
+        return cleaned, f"{pick}{rep.summary()} -> {path}", True
 
     def do_retarget():
         traj, quality = retarget(motion, robot_spec, balance=balance)
@@ -259,6 +327,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--no-balance", action="store_true", help="retarget without the balance-aware mode")
     p.add_argument("--no-foot-cleanup", action="store_true",
                    help="retarget the model's raw motion (default: stance feet are planted first, parco.cleanup)")
+    p.add_argument("--candidates", type=int, default=1, metavar="N",
+                   help="sample N motions in one batch and keep the one whose pelvis stays closest to the planted "
+                        "feet (static balance; see parco.pipeline.select_candidate). Default 1")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
     p.add_argument("--force", action="store_true", help="stream even if the balance check fails (dangerous on hardware)")
@@ -270,7 +341,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         run(args.text, out_dir=args.out, robot=args.robot, port=port, baud=args.baud, seed=args.seed,
             length_s=args.length, balance=not args.no_balance, render=args.render, checkpoint=args.checkpoint,
-            force=args.force, clean_feet=not args.no_foot_cleanup)
+            force=args.force, clean_feet=not args.no_foot_cleanup, candidates=args.candidates)
     except StageFailed as exc:
         print(f"parco run: {exc}", file=sys.stderr)
         return exc.exit_code

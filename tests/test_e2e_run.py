@@ -1,4 +1,5 @@
 """Smoke test of the main job on the embedded model: text -> motion -> trajectory -> report -> stream."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -6,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from parco.errors import BridgeError
 from parco.motion import HumanMotion
 from retarget.trajectory import JointTrajectory
 
@@ -50,3 +52,24 @@ def test_run_flags_turn_the_foot_cleanup_off():
     p = build_parser("parco run")
     assert p.parse_args(["walk"]).no_foot_cleanup is False
     assert p.parse_args(["walk", "--no-foot-cleanup"]).no_foot_cleanup is True
+
+
+def test_candidates_come_from_one_seeded_batch_and_the_most_balanced_is_kept(torch_one_thread):
+    from parco import pipeline
+
+    text = "a person walks forward and waves with the left hand"
+    pool = pipeline.generate_candidates(text, 3, seed=5, length_s=2.0)
+    again = pipeline.generate_candidates(text, 3, seed=5, length_s=2.0)
+    assert len(pool) == 3 and all(m.n_frames == 40 for m in pool)
+    assert all(np.array_equal(a.joints, b.joints) for a, b in zip(pool, again))
+    assert not np.array_equal(pool[0].joints, pool[1].joints)
+    assert "candidate 1 of 3" in pool[1].source
+    i, cleaned, rep, scores = pipeline.select_candidate(pool)
+    assert scores[i] == min(scores) and rep.support_distance_m == scores[i]
+    assert "foot-contact cleanup" in cleaned.source and f"candidate {i} of 3" in cleaned.source
+    # a candidate shorter than MIN_CANDIDATE_S is ranked after every full-length one
+    short = dataclasses.replace(pool[0], joints=pool[0].joints[:8], features=pool[0].features[:8])
+    j, _, _, scores = pipeline.select_candidate([short] + pool[1:])
+    assert j != 0 and scores[0] >= 1.0
+    with pytest.raises(BridgeError):
+        pipeline.generate(text, candidates=2, clean_feet=False)

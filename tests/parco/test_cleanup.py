@@ -221,3 +221,16 @@ def test_jittering_foot_length_does_not_slide_the_planted_toe():
             np.testing.assert_allclose(cleaned.joints[a:b, toe], cleaned.joints[a, toe][None].repeat(b - a, 0),
                                        atol=1e-9)
     assert rep.skate_after_m_s < 1e-6
+
+
+def test_support_distance_is_the_pelvis_distance_from_the_planted_feet():
+    from parco.cleanup import support_distance
+
+    j = np.zeros((3, SMPL22.n_joints, 3))
+    la, ra, pelvis = SMPL22.feet_left[0], SMPL22.feet_right[0], SMPL22.index("pelvis")
+    j[:, la] = [0.1, 0.08, 0.0]
+    j[:, ra] = [-0.1, 0.08, 0.0]
+    j[:, pelvis] = [0.0, 0.9, 0.3]                       # 0.3 m ahead of both ankles
+    stance = np.array([[True, True], [True, False], [False, False]])
+    expect = np.mean([0.3, np.hypot(0.1, 0.3), np.hypot(0.1, 0.3)])
+    assert support_distance(j, stance) == pytest.approx(expect)
