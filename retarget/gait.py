@@ -248,8 +248,11 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
         for i, (a, e, p, yaw) in enumerate(steps):
             path_p[a:e, :2], path_yaw[a:e] = p, yaw
             anchors[a:e, s] = p
-            if i == 0:               # before the first stance: hold that footstep's heading, keep xy
-                path_p[:a, :2] = soles[:a, s, :2] + shift[:a]
+            if i == 0 and a > 0:     # the clip starts in swing: land on the first foothold from there
+                w = _min_jerk(np.arange(a) / a)
+                p_start = soles[0, s, :2] + shift[0]
+                path_p[:a, :2] = p_start[None] + w[:, None] * (p - p_start)[None]
+                path_p[:a, 2] = soles[0, s, 2] * (1 - w)
                 path_yaw[:a] = yaw
             if i + 1 < len(steps):
                 b, _, p1, yaw1 = steps[i + 1]
@@ -264,7 +267,7 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
                 path_p[e:, :2] = soles[e:, s, :2] + shift[e:]
                 path_p[e:, 2] = soles[e:, s, 2]
                 path_yaw[e:] = yaw
-        first = steps[0][0]
+        first = 0
         last = steps[-1][1]
         for t in range(first, last):
             R = _yaw_rot(path_yaw[t])
