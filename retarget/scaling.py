@@ -94,18 +94,16 @@ def _parent_map(names: tuple[str, ...]) -> dict[str, str | None]:
 
 
 def detect_contacts(h: np.ndarray, fps: float, cfg: RetargetConfig) -> np.ndarray:
-    """(T, 2) bool foot contacts from z-up human joints (T, 22, 3): toe low and foot slow."""
+    """(T, 2) bool foot contacts from z-up human joints (T, 22, 3): toe low and foot slow.
+
+    Toe height and foot speed are ``parco.cleanup.foot_measures`` (shared with the foot cleanup
+    that plants generated feet before retargeting, so both read contact the same way)."""
+    from parco.cleanup import foot_measures
+
     out = []
-    toes = [SMPL22.feet_left[1], SMPL22.feet_right[1]]
-    floor = float(np.percentile(h[:, toes, 2].min(axis=1), 5))
-    for ankle, toe in (SMPL22.feet_left, SMPL22.feet_right):
-        mid = 0.5 * (h[:, ankle] + h[:, toe])
-        v = np.zeros(len(h))
-        if len(h) > 1:
-            d = np.linalg.norm(np.diff(mid[:, :2], axis=0), axis=1) * fps
-            v = np.maximum(np.r_[d[0], d], np.r_[d, d[-1]])
-        low = h[:, toe, 2] - floor < cfg.foot.contact_height_m
-        c = low & (v < cfg.foot.contact_speed_m_s)
+    height, speed = foot_measures(h[..., [1, 2, 0]], fps)     # z-up -> y-up (inverse of to_mujoco)
+    for s in range(2):
+        c = (height[:, s] < cfg.foot.contact_height_m) & (speed[:, s] < cfg.foot.contact_speed_m_s)
         # drop isolated single-frame flips
         if len(c) > 2:
             c[1:-1] = np.where((c[:-2] == c[2:]) & (c[1:-1] != c[:-2]), c[:-2], c[1:-1])
