@@ -280,13 +280,16 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
 
 
 CROUCH_M = 0.02         # balance mode, stepping clips: pelvis this far below its straight-leg height [m]
+CROUCH_SMOOTH_S = 2.0   # ... following the human's pelvis height averaged over this long [s]
 KNEE_SHARE = 0.5        # knee targets move by this fraction of the pelvis shift
 
 
-def crouch(rob: LoadedRobot, tg: Targets, depth_m: float | None = None) -> tuple[Targets, np.ndarray]:
+def crouch(rob: LoadedRobot, tg: Targets, depth_m: float | None = None, fps: float = 20.0) -> tuple[Targets, np.ndarray]:
     """Targets of a crouched walk at constant pelvis height: every upper-body keypoint target is
     shifted vertically (``dz`` per frame, knees by ``KNEE_SHARE * dz``, feet untouched) so that
-    the pelvis target sits ``depth_m`` below the robot's straight-leg pelvis height.
+    the pelvis target follows the human's pelvis height averaged over ``CROUCH_SMOOTH_S`` (squats
+    and slow height changes kept, the per-step bob removed), at most ``depth_m`` below the robot's
+    straight-leg pelvis height (a lower hip also reaches further).
 
     Small servo humanoids walk with bent knees at a constant height: the human pelvis bob
     (15-40 mm at robot scale) otherwise drives both knees at the leg speed bound in every step,
@@ -299,8 +302,12 @@ def crouch(rob: LoadedRobot, tg: Targets, depth_m: float | None = None) -> tuple
     root = names.index(rob.cfg.root_keypoint)
     ankles = [names.index(n) for n in ("L_ankle", "R_ankle") if n in names]
     sole_z = float(np.mean([rob.rest.pos[k, 2] for k in ankles])) - rob.rest.ankle_height if ankles else 0.0
-    z_target = float(rob.rest.pos[root, 2] - sole_z) - depth
-    dz = z_target - tg.pos[:, root, 2]
+    zh = tg.pos[:, root, 2]
+    n = max(1, min(len(zh), int(round(CROUCH_SMOOTH_S * fps))))
+    pad = np.concatenate([np.repeat(zh[:1], n // 2), zh, np.repeat(zh[-1:], n - 1 - n // 2)])
+    slow = np.convolve(pad, np.ones(n) / n, mode="valid")          # the human's slow height changes
+    z_target = np.minimum(float(rob.rest.pos[root, 2] - sole_z) - depth, slow)
+    dz = z_target - zh
     pos = tg.pos.copy()
     for k, n in enumerate(names):
         if n.endswith(("_ankle", "_foot")):

@@ -170,7 +170,7 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     crouch_dz = np.zeros(T)
     stepping = bool((tg.contact.sum(axis=1) == 1).any())
     if gait.CROUCH_M > 0 and stepping:     # stepping: a crouched walk at constant height
-        tg, crouch_dz = gait.crouch(rob, tg)
+        tg, crouch_dz = gait.crouch(rob, tg, fps=fps)
     tg_steps = tg
     plan = support_phases(tg.contact, fps)
     single = plan.sum(axis=1) == 1

@@ -148,17 +148,22 @@ def test_footstep_plan_holds_footholds_and_plans_a_flat_landing_swing():
     assert np.array_equal(out.pos[:, others], tg.pos[:, others])
 
 
-def test_crouch_puts_the_pelvis_at_a_constant_lower_height():
+def test_crouch_removes_the_pelvis_bob_and_caps_the_height():
+    import dataclasses
+
     rob = load_robot(default_robot())
     tg = _stepping_targets(rob)
-    out, dz = crouch(rob, tg, 0.02)
     root = tg.names.index(rob.cfg.root_keypoint)
-    assert np.ptp(out.pos[:, root, 2]) < 1e-12
+    tg.pos[:, root, 2] += 0.01 * np.sin(np.linspace(0, 8 * np.pi, len(tg.pos)))   # a 4-step bob
+    out, dz = crouch(rob, tg, 0.02)
+    assert np.ptp(out.pos[:, root, 2]) < 0.25 * np.ptp(tg.pos[:, root, 2])   # bob removed, height kept low
     ka, kk = tg.names.index("L_ankle"), tg.names.index("L_knee")
     assert np.array_equal(out.pos[:, ka], tg.pos[:, ka])
     assert np.allclose(out.pos[:, kk, 2] - tg.pos[:, kk, 2], 0.5 * dz)
-    _, dz0 = crouch(rob, tg, 0.0)
-    assert np.allclose(dz0 - dz, 0.02)
+    high = tg.pos.copy()
+    high[:, root, 2] += 1.0                                       # a pelvis far above the robot's reach
+    _, dz_high = crouch(rob, dataclasses.replace(tg, pos=high), 0.02)
+    assert np.ptp(dz_high + high[:, root, 2]) < 1e-12             # held at straight-leg height - 2 cm
 
 
 def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
