@@ -34,8 +34,15 @@ def test_balance_moves_zmp_towards_support(walk):
     assert s["mode"] == "balance"
     assert sup["zmp_margin_min_mm_before"] < -50                     # the human walk is not balanced as is
     assert sup["zmp_margin_min_mm_after"] > sup["zmp_margin_min_mm_before"] + 50
-    assert s["quality"]["verdict"].startswith("PASS")
-    assert s["deviation"]["keypoint_error_median_mm_after"] >= s["deviation"]["keypoint_error_median_mm_before"]
+    q = s["quality"]
+    assert q["joint_limit_violations"] == 0 and q["speed_violations"] == 0 and q["failed_frames"] == 0
+    assert q["skate_mm_per_frame"]["median"] < 5.0 and q["penetration_max_mm"] <= 5.0
+    dev = s["deviation"]
+    assert dev["keypoint_error_median_mm_after"] >= dev["keypoint_error_median_mm_before"]
+    # a human-pace walk takes longer steps than the robot can (gait.limit_steps): the body falls
+    # behind the human path, reported as a deviation (and the keypoint error grows with it)
+    assert dev["step_shift_max_mm"] > 50
+    assert dev["keypoint_error_median_mm_after"] < dev["step_shift_max_mm"]
 
 
 def test_balance_reaches_margin_on_a_feasible_lean():
