@@ -1,21 +1,34 @@
 """Benchmark: this project's CasADi/IPOPT IK vs mink on the same robot, targets and weights.
 
-    python benchmarks/retarget.py [--clips 5] [--mink-iters 10] [--no-real]
+    python benchmarks/retarget.py [--clips 5] [--mink-iters 10] [--no-real] [--cpu] [--ablation]
 
 Clips: procedural corpus clips (``parco.corpus``, when present), synthetic clips
 (``retarget.synthetic``) and the shared real HumanML3D clip (``../shared/data``, when present).
-Both solvers get the scaled keypoint targets of ``retarget.scaling`` with the config weights
-(mink: ``FrameTask`` position cost = sqrt(weight), torso/feet orientation tasks, posture task,
-``ConfigurationLimit``; up to ``--mink-iters`` QP iterations per frame, daqp, stopping when the
-weighted error improves by < 1e-4 m, GMR style).  Ours is the per-frame NLP with joint limits,
-servo speed bounds and foot contacts; "lite" is the same NLP with the constraints mink lacks switched
-off (no stance contacts, no speed bound, no head term; ground and foot-separation bounds stay).
-frames/s excludes the one-time NLP build (printed separately); keypoint error is measured by
-MuJoCo FK against the targets.  Prints one table, one row per clip and solver.
+Every solver gets the scaled keypoint targets of ``retarget.scaling`` with the config weights.
+Three rows per clip:
+
+* ``product`` -- the per-frame NLP as shipped: joint limits, servo speed bound, stance feet on the
+  ground / flat / not sliding, swing feet above ground, feet apart, head orientation, smoothing.
+  It solves a harder problem than mink, so its error is NOT comparable to mink's.
+* ``same`` -- the same NLP with mink's task set only (keypoint positions, torso and foot
+  orientation, posture; joint limits as bounds; no rows, no speed bound, no head or smoothing
+  term): ``LoadedRobot.ik_constraints = False``.  This row and ``mink`` solve the same problem and
+  are the like-for-like comparison.
+* ``mink`` -- ``FrameTask`` position cost sqrt(w) per keypoint, torso/feet orientation cost
+  sqrt(2 w) (our cost w |R - R*|_F^2 = 2 w theta^2 for a rotation error theta; mink's is
+  c^2 theta^2), ``PostureTask`` sqrt(posture_weight), ``ConfigurationLimit``; up to
+  ``--mink-iters`` QP iterations per frame, daqp, stopping when the keypoint error improves by
+  < 1e-4 m (GMR style).
+
+frames/s excludes the one-time NLP build and compilation (printed separately); ``--cpu`` times
+with the process CPU clock instead of the wall clock (fairer on a shared, loaded machine).
+Keypoint error is measured by MuJoCo FK against the targets.  ``--ablation`` adds the error and
+speed of the product NLP with one feature switched off at a time (where its error comes from).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -80,8 +93,10 @@ class MinkIK:
             kind, name = kp.target
             self.tasks.append(mink.FrameTask(name, kind, position_cost=np.sqrt(kp.weight), orientation_cost=0.0))
         self.kp_tasks = list(self.tasks)
-        self.torso = mink.FrameTask(cfg.torso_body, "body", position_cost=0.0, orientation_cost=np.sqrt(cfg.torso_weight))
-        self.feet = [mink.FrameTask(b, "body", position_cost=0.0, orientation_cost=np.sqrt(cfg.foot.weight))
+        # ours: w |R - R*|_F^2 = 4 w (1 - cos theta) ~ 2 w theta^2; mink: c^2 |log(R*^T R)|^2 = c^2 theta^2
+        self.torso = mink.FrameTask(cfg.torso_body, "body", position_cost=0.0,
+                                    orientation_cost=np.sqrt(2 * cfg.torso_weight))
+        self.feet = [mink.FrameTask(b, "body", position_cost=0.0, orientation_cost=np.sqrt(2 * cfg.foot.weight))
                      for b in (cfg.foot.left_body, cfg.foot.right_body)]
         posture = mink.PostureTask(m, cost=np.sqrt(max(cfg.posture_weight, 1e-6)))
         posture.set_target(m.qpos0)
@@ -116,69 +131,107 @@ class MinkIK:
         return out, iters / T
 
 
+def same_problem(rob):
+    """``rob`` with mink's task set only: no rows, no speed bound, no head or smoothing term."""
+    cfg = dataclasses.replace(rob.cfg, max_speed_rad_s=1e6, head_weight=0.0, smooth_weight=0.0)
+    return dataclasses.replace(rob, cfg=cfg, ik_constraints=False)
+
+
+def ablations(rob) -> list[tuple[str, object, bool]]:
+    """(label, robot, keep contacts) for the product NLP with one feature off at a time."""
+    c = rob.cfg
+    return [("product", rob, True),
+            ("-contacts", rob, False),
+            ("-speed bound", dataclasses.replace(rob, cfg=dataclasses.replace(c, max_speed_rad_s=1e6)), True),
+            ("-head, -smoothing", dataclasses.replace(rob, cfg=dataclasses.replace(c, head_weight=0.0,
+                                                                                    smooth_weight=0.0)), True),
+            ("-all rows", dataclasses.replace(rob, ik_constraints=False), False),
+            ("same (mink's set)", same_problem(rob), False)]
+
+
+def run_ours(rob, tg, contacts: bool, clock) -> tuple[float, np.ndarray, float]:
+    if not contacts:
+        tg = dataclasses.replace(tg, contact=np.zeros_like(tg.contact))
+    t0 = clock()
+    res = solve_frames(rob, tg, 20.0, keep_going=True)
+    dt = clock() - t0
+    return dt, keypoint_error_mm(rob, res["q"], res["base_pos"], res["base_quat"], tg.pos), float(np.mean(res["iters"]))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=int, default=5, help="number of corpus clips")
     ap.add_argument("--mink-iters", type=int, default=10)
     ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--cpu", action="store_true", help="time with the process CPU clock (loaded machine)")
+    ap.add_argument("--ablation", action="store_true", help="also: product NLP with one feature off at a time")
     args = ap.parse_args()
-    from retarget.solver import frame_solver
+    from retarget.solver import JIT_STATUS, frame_solver
 
+    clock = time.process_time if args.cpu else time.perf_counter
     rob = load_robot(default_robot())
+    same = same_problem(rob)
     t0 = time.perf_counter()
     frame_solver(rob)
+    frame_solver(same)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     mk = MinkIK(rob, args.mink_iters)
     mink_setup_s = time.perf_counter() - t0
-    print(f"robot {rob.name}: {rob.n} joints, {len(rob.keypoints)} keypoints; NLP build {build_s:.2f} s (once), "
-          f"mink setup {mink_setup_s:.2f} s")
-    import dataclasses
-
-    lite = dataclasses.replace(rob, cfg=dataclasses.replace(rob.cfg, max_speed_rad_s=1e3, head_weight=0.0))
-    frame_solver(lite)
-    hdr = f"{'clip':<14}{'frames':>7} | {'ours f/s':>9}{'med mm':>8}{'p95 mm':>8}{'iters':>6} | " \
-          f"{'lite f/s':>9}{'med mm':>8}{'p95 mm':>8} | " \
-          f"{'mink f/s':>9}{'med mm':>8}{'p95 mm':>8}{'iters':>6} | {'speedup':>7}"
+    print(f"robot {rob.name}: {rob.n} joints, {len(rob.keypoints)} keypoints; NLP build {build_s:.2f} s (once; "
+          f"compiled functions: {', '.join(f'{k} {v}' for k, v in JIT_STATUS.items() if '_' not in k)}), "
+          f"mink setup {mink_setup_s:.2f} s; clock: {'process CPU' if args.cpu else 'wall'}")
+    hdr = f"{'clip':<13}{'frames':>7} | {'product':>8}{'med mm':>7}{'p95 mm':>7}{'it':>4} | " \
+          f"{'same':>6}{'med mm':>7}{'p95 mm':>7}{'it':>4} | {'mink':>6}{'med mm':>7}{'p95 mm':>7}{'it':>4} | " \
+          f"{'same/mink':>9}{'prod/mink':>10}"
+    print("frames/s per solver; 'same' and 'mink' solve the same problem (comparable); 'product' adds the "
+          "feet/ground rows, speed bound, head and smoothing terms (not comparable)")
     print(hdr)
     print("-" * len(hdr))
-    tot = {"ours_t": 0.0, "mink_t": 0.0, "lite_t": 0.0, "frames": 0, "ours_e": [], "mink_e": [], "lite_e": []}
-    for name, joints in clips(args.clips, not args.no_real):
+    keys = ("prod", "same", "mink")
+    tot = {k: [0.0, [], []] for k in keys}
+    F = 0
+    all_clips = clips(args.clips, not args.no_real)
+    for name, joints in all_clips:
         tg = scale_motion(joints, 20.0, rob.cfg, rob.rest)
         T = len(joints)
-        t0 = time.perf_counter()
-        res = solve_frames(rob, tg, 20.0, keep_going=True)
-        t_ours = time.perf_counter() - t0
-        e_ours = keypoint_error_mm(rob, res["q"], res["base_pos"], res["base_quat"], tg.pos)
-        tg_lite = dataclasses.replace(tg, contact=np.zeros_like(tg.contact))
-        t0 = time.perf_counter()
-        res_l = solve_frames(lite, tg_lite, 20.0, keep_going=True)
-        t_lite = time.perf_counter() - t0
-        e_lite = keypoint_error_mm(rob, res_l["q"], res_l["base_pos"], res_l["base_quat"], tg.pos)
-        t0 = time.perf_counter()
+        row = {"prod": run_ours(rob, tg, True, clock), "same": run_ours(same, tg, False, clock)}
+        t0 = clock()
         qm, it_m = mk.solve(tg, 1.0 / 20.0)
-        t_mink = time.perf_counter() - t0
-        e_mink = keypoint_error_mm(rob, qm[:, 7:], qm[:, :3], qm[:, 3:7], tg.pos)
-        print(f"{name:<14}{T:>7} | {T / t_ours:>9.0f}{np.median(e_ours):>8.2f}{np.percentile(e_ours, 95):>8.2f}"
-              f"{np.mean(res['iters']):>6.1f} | {T / t_lite:>9.0f}{np.median(e_lite):>8.2f}"
-              f"{np.percentile(e_lite, 95):>8.2f} | {T / t_mink:>9.0f}{np.median(e_mink):>8.2f}"
-              f"{np.percentile(e_mink, 95):>8.2f}{it_m:>6.1f} | {t_mink / t_ours:>6.2f}x")
-        tot["ours_t"] += t_ours
-        tot["mink_t"] += t_mink
-        tot["frames"] += T
-        tot["ours_e"].append(e_ours)
-        tot["lite_t"] += t_lite
-        tot["lite_e"].append(e_lite)
-        tot["mink_e"].append(e_mink)
-    eo, em, el = (np.concatenate(tot[k]) for k in ("ours_e", "mink_e", "lite_e"))
-    F = tot["frames"]
+        row["mink"] = (clock() - t0, keypoint_error_mm(rob, qm[:, 7:], qm[:, :3], qm[:, 3:7], tg.pos), it_m)
+        cells = []
+        for k in keys:
+            dt, e, it = row[k]
+            w = 8 if k == "prod" else 6
+            cells.append(f"{T / dt:>{w}.0f}{np.median(e):>7.2f}{np.percentile(e, 95):>7.2f}{it:>4.1f}")
+            tot[k][0] += dt
+            tot[k][1].append(e)
+            tot[k][2].append(np.full(T, it))
+        F += T
+        print(f"{name:<13}{T:>7} | " + " | ".join(cells) +
+              f" | {row['mink'][0] / row['same'][0]:>8.2f}x{row['mink'][0] / row['prod'][0]:>9.2f}x")
     print("-" * len(hdr))
-    print(f"{'all':<14}{F:>7} | {F / tot['ours_t']:>9.0f}{np.median(eo):>8.2f}{np.percentile(eo, 95):>8.2f}{'':>6} | "
-          f"{F / tot['lite_t']:>9.0f}{np.median(el):>8.2f}{np.percentile(el, 95):>8.2f} | "
-          f"{F / tot['mink_t']:>9.0f}{np.median(em):>8.2f}{np.percentile(em, 95):>8.2f}{'':>6} | "
-          f"{tot['mink_t'] / tot['ours_t']:>6.2f}x")
-    print(f"targets: >= 1.5x mink frames/s at no worse error, >= 400 frames/s (20x real time at 20 fps); "
-          f"ours incl. build: {F / (tot['ours_t'] + build_s):.0f} frames/s")
+    cells = []
+    for k in keys:
+        dt, e, it = tot[k][0], np.concatenate(tot[k][1]), np.concatenate(tot[k][2])
+        w = 8 if k == "prod" else 6
+        cells.append(f"{F / dt:>{w}.0f}{np.median(e):>7.2f}{np.percentile(e, 95):>7.2f}{it.mean():>4.1f}")
+    print(f"{'all':<13}{F:>7} | " + " | ".join(cells) +
+          f" | {tot['mink'][0] / tot['same'][0]:>8.2f}x{tot['mink'][0] / tot['prod'][0]:>9.2f}x")
+    print(f"targets: 'same' >= 1.5x mink frames/s at no worse median and p95 error; >= 400 frames/s "
+          f"(20x real time at 20 fps); product incl. build: {F / (tot['prod'][0] + build_s):.0f} frames/s")
+    if args.ablation:
+        print("\nablation (all clips): where the product NLP's keypoint error comes from")
+        for label, r, contacts in ablations(rob):
+            frame_solver(r)
+            dt, es, its = 0.0, [], []
+            for name, joints in all_clips:
+                tg = scale_motion(joints, 20.0, rob.cfg, rob.rest)
+                d, e, it = run_ours(r, tg, contacts, clock)
+                dt, es, its = dt + d, es + [e], its + [it]
+            e = np.concatenate(es)
+            print(f"  {label:<20} {F / dt:>6.0f} frames/s  median {np.median(e):5.2f} mm  "
+                  f"p95 {np.percentile(e, 95):6.2f} mm  iterations {np.mean(its):.1f}")
     return 0
 
 

@@ -45,6 +45,8 @@ class LoadedRobot:
     sole_offset: tuple[np.ndarray, np.ndarray]     # sole site in the foot body frame
     rest: RobotRest
     mass: float
+    ik_constraints: bool = True          # False: per-frame NLP with costs and variable bounds only (no ground,
+                                         # stance or separation rows) -- the benchmark's like-for-like mink row
 
     @property
     def n(self) -> int:

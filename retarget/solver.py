@@ -21,8 +21,14 @@ balance preview QP) serve ``retarget.window``.
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -33,12 +39,18 @@ from retarget.robot_model import LoadedRobot
 from retarget.trajectory import STATUS_ACCEPTABLE, STATUS_FAILED, STATUS_OK
 
 
+# Warm-started per-frame solve.  Costs are weighted m^2 (~1e-3 at the optimum), scaled by 10: tol 5e-3
+# asks for an unscaled gradient of 5e-4 (the keypoint error is the same as with 1e-5 to 0.01 mm median);
+# rows are metres: 0.01 mm at tol, 0.1 mm at the acceptable level (the bound ``FrameSolver.solve``
+# checks).  The barrier stays at mu 1e-6 (monotone): the start is already near the optimum with its
+# multipliers, so the adaptive mu oracle's extra work buys nothing (measured: same error, 2.5 instead
+# of 3.0 iterations per frame on the benchmark clips).
 IPOPT_WARM = {
-    "print_level": 0, "sb": "yes", "tol": 1e-3, "acceptable_tol": 5e-3, "acceptable_iter": 2,
-    "max_iter": 40, "mu_strategy": "adaptive", "nlp_scaling_method": "none", "warm_start_init_point": "yes", "mu_init": 1e-4,
-    "warm_start_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-    "hessian_approximation": "exact", "linear_solver": "mumps",
-    "obj_scaling_factor": 100.0,   # costs are ~1e-4 m^2: scaled, tol 1e-3 gives the same keypoint error as 1e-6
+    "print_level": 0, "sb": "yes", "tol": 5e-3, "acceptable_tol": 1e-2, "acceptable_iter": 2,
+    "acceptable_constr_viol_tol": 1e-4, "constr_viol_tol": 1e-5, "max_iter": 40,
+    "mu_strategy": "monotone", "mu_init": 1e-6, "nlp_scaling_method": "none", "obj_scaling_factor": 10.0,
+    "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6,
+    "warm_start_mult_bound_push": 1e-6, "hessian_approximation": "exact", "linear_solver": "mumps",
 }
 IPOPT_COLD = {"print_level": 0, "sb": "yes", "tol": 1e-6, "acceptable_tol": 1e-4, "max_iter": 300,
               "hessian_approximation": "exact", "linear_solver": "mumps", "obj_scaling_factor": 100.0}
@@ -47,6 +59,75 @@ NLPSOL_OPTS = {"print_time": False, "record_time": False, "calc_lam_p": False, "
 _OK = {"Solve_Succeeded"}
 BALANCE_PENALTY = 10.0    # L1 weight on support-polygon violation [1/m] (exact penalty when multipliers < it)
 _ACCEPT = {"Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small"}
+
+
+# ---- compiled NLP functions (CasADi code generation + gcc, cached) ---------------------------
+JIT_ENV = "PARCO_IK_JIT"        # "0": never compile (SX virtual machine); otherwise compile once and cache
+JIT_CACHE_ENV = "PARCO_IK_CACHE"  # cache folder (default $XDG_CACHE_HOME/parco_bridge/ik, else ~/.cache/...)
+JIT_CFLAGS = ("-O1", "-fPIC", "-shared")   # -O1: ~10 s per NLP, runs as fast as -O2 (which takes ~40 s)
+_NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad")
+JIT_STATUS: dict[str, str] = {}  # NLP name -> "compiled", "cached", "off" or why it fell back to SX
+
+
+def jit_cache_dir() -> Path:
+    """Where compiled NLP libraries are kept (one file per generated source)."""
+    env = os.environ.get(JIT_CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "parco_bridge" / "ik"
+
+
+def _compiled_library(name: str, prob: dict) -> Path | None:
+    """A shared library holding the NLP's oracle functions, or None (JIT off, no compiler, error).
+
+    The C source CasADi generates for the problem is hashed (with the CasADi version and the
+    flags), so a cached library always matches the model, the config weights and the NLP layout;
+    nothing is compiled when a library with that hash exists.  Any failure falls back to the SX
+    virtual machine (same results, ~0.5 ms slower per frame); the reason is kept in ``JIT_STATUS``.
+    """
+    if os.environ.get(JIT_ENV, "1").strip().lower() in ("0", "no", "off", "false"):
+        JIT_STATUS[name] = "off"
+        return None
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        JIT_STATUS[name] = "no C compiler on PATH"
+        return None
+    sx = ca.nlpsol("nlp", "ipopt", prob, {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False})
+    cg = ca.CodeGenerator("parco_ik", {"with_header": False})
+    cg.add(sx.oracle())
+    for fn in _NLP_FUNCTIONS:
+        cg.add(sx.get_function(fn))
+    src = cg.dump()
+    key = hashlib.sha256("\n".join([ca.__version__, " ".join(JIT_CFLAGS), src]).encode()).hexdigest()[:24]
+    folder = jit_cache_dir()
+    lib = folder / f"ik_{key}.so"
+    if lib.is_file():
+        JIT_STATUS[name] = "cached"
+        return lib
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            c_file, so_tmp = Path(tmp) / "parco_ik.c", Path(tmp) / "parco_ik.so"
+            c_file.write_text(src)
+            subprocess.run([cc, *JIT_CFLAGS, str(c_file), "-o", str(so_tmp), "-lm"], check=True,
+                           capture_output=True, timeout=600)
+            os.replace(so_tmp, lib)         # atomic: concurrent processes never see half a file
+    except (OSError, subprocess.SubprocessError) as exc:
+        JIT_STATUS[name] = f"compile failed ({type(exc).__name__})"
+        return None
+    JIT_STATUS[name] = "compiled"
+    return lib
+
+
+def _nlpsol(name: str, prob: dict, ipopt: dict, lib: Path | None) -> ca.Function:
+    opts = {"ipopt": ipopt, **NLPSOL_OPTS}
+    if lib is not None:
+        try:
+            return ca.nlpsol(name, "ipopt", str(lib), opts)
+        except RuntimeError:            # unloadable library (e.g. another architecture): SX instead
+            JIT_STATUS[name] = "library failed to load"
+    return ca.nlpsol(name, "ipopt", prob, opts)
 
 
 class IKFailed(RetargetError):
@@ -70,14 +151,18 @@ def rot_from_w(w) -> list:
     return kin.quat_to_mat(kin.normalise_quat([1.0, w[0] / 2, w[1] / 2, w[2] / 2], ca))
 
 
+def _quat_mul(a, b) -> list:
+    """Hamilton product of two quaternions (w, x, y, z): numbers or CasADi scalars."""
+    return [a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]]
+
+
 def quat_from_w(quat_ref: np.ndarray, w: np.ndarray) -> np.ndarray:
     dq = np.array([1.0, *(np.asarray(w) / 2)])
     dq /= np.linalg.norm(dq)
-    a, b = quat_ref, dq
-    q = np.array([a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-                  a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-                  a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-                  a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]])
+    q = np.array(_quat_mul(quat_ref, dq))
     return q / np.linalg.norm(q)
 
 
@@ -170,12 +255,23 @@ class FrameResult:
 
 
 class FrameSolver:
-    """Per-frame IK NLP for one robot, built once (see the module docstring)."""
+    """Per-frame IK NLP for one robot, built once (see the module docstring).
+
+    ``constraints=False`` drops every row (ground, stance, separation): only the costs and the
+    variable bounds remain -- the problem a differential-IK library such as mink solves, used by
+    ``benchmarks/retarget.py`` for a like-for-like comparison.
+
+    Each solve is one call of a CasADi Function wrapping ``nlpsol``: one packed input vector
+    (initial guess, parameters, bounds, multipliers) and one packed output vector (solution,
+    multipliers, rows, residual, soles, foot rotations, COM, base quaternion), so a frame costs one
+    numpy->DM conversion instead of a dozen (each ~20 us).
+    """
 
     N_G = 21   # corners 8, sole z 2, sole xy 4, flat 4, separation 3 (sole, toe, heel pairs)
 
-    def __init__(self, robot: LoadedRobot):
+    def __init__(self, robot: LoadedRobot, constraints: bool = True):
         self.robot = robot
+        self.constraints = bool(constraints)
         cfg = robot.cfg
         F = features(robot)
         self.feat = F
@@ -197,19 +293,69 @@ class FrameSolver:
         f += cfg.foot.weight * (ca.sumsqr(feet[0, :].T - rf[0:9]) + ca.sumsqr(feet[1, :].T - rf[9:18]))
         if robot.head_body is not None and cfg.head_weight > 0:
             f += cfg.head_weight * ca.sumsqr(head - rh)
-        f += cfg.posture_weight * ca.sumsqr(x[6:]) + cfg.smooth_weight * ca.sumsqr(x - xprev)
+        f += cfg.posture_weight * ca.sumsqr(x[6:])
+        if cfg.smooth_weight > 0:
+            f += cfg.smooth_weight * ca.sumsqr(x - xprev)
         f += com_t[2] * ca.sumsqr(com[0:2] - com_t[0:2])
-        d = soles[0, 0:2] - soles[1, 0:2]
-        g = ca.vertcat(corners[:, 2], soles[:, 2],
-                       (soles[0, 0:2] - anchor[0:2].T).T, (soles[1, 0:2] - anchor[2:4].T).T,
-                       feet[0, 2], feet[0, 5], feet[1, 2], feet[1, 5], ca.sumsqr(d),
-                       ca.sumsqr(ends[0, 0:2] - ends[2, 0:2]), ca.sumsqr(ends[1, 0:2] - ends[3, 0:2]))
+        if self.constraints:
+            d = soles[0, 0:2] - soles[1, 0:2]
+            g = ca.vertcat(corners[:, 2], soles[:, 2],
+                           (soles[0, 0:2] - anchor[0:2].T).T, (soles[1, 0:2] - anchor[2:4].T).T,
+                           feet[0, 2], feet[0, 5], feet[1, 2], feet[1, 5], ca.sumsqr(d),
+                           ca.sumsqr(ends[0, 0:2] - ends[2, 0:2]), ca.sumsqr(ends[1, 0:2] - ends[3, 0:2]))
+        else:
+            g = ca.SX(0, 1)
+        self.n_g = int(g.shape[0])
         p = ca.vertcat(ca.vec(tgt), rref, xprev, rt, rf, rh, anchor, com_t)
         self.np_ = int(p.shape[0])
         prob = {"x": x, "p": p, "f": f, "g": g}
-        self.warm = ca.nlpsol("ik_warm", "ipopt", prob, {"ipopt": IPOPT_WARM, **NLPSOL_OPTS})
-        self.cold = ca.nlpsol("ik_cold", "ipopt", prob, {"ipopt": IPOPT_COLD, **NLPSOL_OPTS})
+        name = "ik" if self.constraints else "ik_bounds_only"
+        lib = _compiled_library(name, prob)
+        self.jit = JIT_STATUS.get(name, "off")
+        self.warm = _nlpsol(name + "_warm", prob, IPOPT_WARM, lib)
+        self.cold = _nlpsol(name + "_cold", prob, IPOPT_COLD, lib)
+        if lib is not None and JIT_STATUS.get(name + "_warm") == "library failed to load":
+            self.jit = JIT_STATUS[name + "_warm"]
         self.sep2 = cfg.foot.min_separation_m ** 2
+        # packed input: x guess, tgt (column-major), quat_ref, x_prev, R_torso, R_feet, R_head, anchor,
+        # com_target, q_prev, dq_max, lbg, ubg, lam_x0, lam_g0
+        ng, n = self.n_g, robot.n
+        sizes = [nx, 3 * K, 4, nx, 9, 18, 9, 4, 3, n, n, ng, ng, nx, ng]
+        self._offsets = np.cumsum([0] + sizes)
+        self._zsp = ca.Sparsity.dense(int(sum(sizes)), 1)
+        self._lo6, self._hi6 = np.full(6, -np.inf), np.full(6, np.inf)
+        self._gb: dict = {}
+        self._step = {kind: self._stepper(solver, sizes) for kind, solver in (("warm", self.warm), ("cold", self.cold))}
+
+    def _stepper(self, solver: ca.Function, sizes: list[int]) -> ca.Function:
+        """One frame as one Function: bounds from the previous pose and the speed bound, the initial
+        guess clipped into them, the NLP solve, then the features of the solution and the bound
+        violation, all packed into one output vector (layout: ``solve``)."""
+        K, ng = self.feat.K, self.n_g
+        z = ca.MX.sym("z", int(sum(sizes)))
+        xg, tgt, quat, xprev, rt, rf, rh, anc, comt, qprev, dq, lbg, ubg, lamx, lamg = \
+            ca.vertsplit(z, [int(o) for o in self._offsets])
+        lbx = ca.vertcat(ca.DM(self._lo6), ca.fmax(ca.DM(self.robot.lower), qprev - dq))
+        ubx = ca.vertcat(ca.DM(self._hi6), ca.fmin(ca.DM(self.robot.upper), qprev + dq))
+        x0 = ca.fmin(ca.fmax(xg, lbx), ubx)
+        qs = [quat[i] for i in range(4)]
+        R = kin.quat_to_mat(qs)
+        rref = ca.vertcat(*[R[i][j] for i in range(3) for j in range(3)])
+        p = ca.vertcat(tgt, rref, xprev, rt, rf, rh, anc, comt)
+        sol = solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lamx, lam_g0=lamg)
+        xs = sol["x"]
+        viol = ca.fmax(ca.mmax(lbx - xs), ca.mmax(xs - ubx))
+        if ng:
+            viol = ca.fmax(viol, ca.fmax(ca.mmax(lbg - sol["g"]), ca.mmax(sol["g"] - ubg)))
+        kp, torso, feet, head, soles, corners, com, ends = self.feat.fn(xs, rref)
+        err = kp - ca.reshape(tgt, K, 3)
+        res = ca.sqrt(ca.sumsqr(err) / K)
+        dqw = [1.0, xs[3] / 2, xs[4] / 2, xs[5] / 2]
+        qn = _quat_mul(qs, kin.normalise_quat(dqw, ca))
+        quat_new = ca.vertcat(*kin.normalise_quat(qn, ca))
+        out = ca.vertcat(xs, sol["lam_x"], sol["lam_g"] if ng else ca.MX(0, 1), ca.fmax(viol, 0), res,
+                         ca.vec(soles.T), ca.vec(feet.T), com, quat_new)
+        return ca.Function("step_" + solver.name(), [z], [out])
 
     def g_bounds(self, contact: np.ndarray, anchors: np.ndarray | None, relax: bool = False,
                  clearance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -221,7 +367,10 @@ class FrameSolver:
         ``relax`` keeps only the ground and separation rows (fallback when stance is infeasible).
         ``clearance`` (2,) [m]: a swing foot's corners at least this high (balance mode: the
         servos' sag and lag must not scuff the swing foot on the floor).
+        Without rows (``constraints=False``) both arrays are empty.
         """
+        if not self.constraints:
+            return np.zeros(0), np.zeros(0)
         lb = np.full(self.N_G, -np.inf)
         ub = np.full(self.N_G, np.inf)
         lb[0:8] = 0.0                               # corners above ground
@@ -242,11 +391,11 @@ class FrameSolver:
         return lb, ub
 
     def x_bounds(self, q_prev: np.ndarray | None, dq_max: float) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.robot.lower.copy(), self.robot.upper.copy()
+        lo, hi = self.robot.lower, self.robot.upper
         if q_prev is not None:
             lo = np.maximum(lo, q_prev - dq_max)
             hi = np.minimum(hi, q_prev + dq_max)
-        return np.r_[np.full(6, -np.inf), lo], np.r_[np.full(6, np.inf), hi]
+        return np.concatenate((self._lo6, lo)), np.concatenate((self._hi6, hi))
 
     def solve(self, frame: int, tgt: np.ndarray, quat_ref: np.ndarray, x_prev: np.ndarray,
               rt: np.ndarray, rf: np.ndarray, rh: np.ndarray, contact: np.ndarray, anchors: np.ndarray | None,
@@ -256,40 +405,57 @@ class FrameSolver:
         """Solve one frame; ``x_prev`` is in the chart of ``quat_ref`` (its w part is zero);
         ``com_target`` = (x, y, weight) pulls the COM (balance pass)."""
         t0 = time.perf_counter()
-        R_ref = _quat_mat(quat_ref)
-        anc = np.zeros((2, 2)) if anchors is None else np.where(np.isfinite(anchors), anchors, 0.0)
-        p = np.r_[tgt.reshape(-1, order="F"), R_ref.reshape(-1), x_prev, rt.reshape(-1), rf.reshape(-1),
-                  rh.reshape(-1), anc.reshape(-1), np.zeros(3) if com_target is None else com_target]
-        lbx, ubx = self.x_bounds(q_prev, dq_max)
-        x0 = np.clip(x_prev if x_guess is None else x_guess, lbx, ubx)
-        attempts = [("warm", False), ("cold", False), ("cold", True)] if warm is not None else \
-                   [("cold", False), ("cold", True)]
+        nx, ng, n = self.feat.nx, self.n_g, self.robot.n
+        anc = _ZERO4 if anchors is None else np.where(np.isfinite(anchors), anchors, 0.0).reshape(-1)
+        if q_prev is None:
+            q_prev, dq = np.zeros(n), np.full(n, np.inf)
+        else:
+            dq = np.broadcast_to(np.asarray(dq_max, float), (n,))
+        head = (x_prev if x_guess is None else x_guess, np.asarray(tgt, float).reshape(-1, order="F"), quat_ref,
+                x_prev, np.reshape(rt, -1), np.reshape(rf, -1), np.reshape(rh, -1), anc,
+                _ZERO3 if com_target is None else com_target, q_prev, dq)
+        attempts = _ATTEMPTS_WARM if warm is not None else _ATTEMPTS_COLD
         for kind, relax in attempts:
-            lbg, ubg = self.g_bounds(contact, anchors, relax, clearance)
-            args = dict(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-            solver = self.warm if kind == "warm" else self.cold
-            if kind == "warm":
-                args.update(lam_x0=warm.lam_x, lam_g0=warm.lam_g)
-            sol = solver(**args)
-            st = solver.stats()
+            lbg, ubg = self._bounds_cached(contact, anchors, relax, clearance)
+            if kind == "warm" and warm.lam_x.shape == (nx,) and warm.lam_g.shape == (ng,):
+                lam = (warm.lam_x, warm.lam_g)
+            else:
+                lam = (np.zeros(nx), np.zeros(ng))
+            step = self._step[kind]
+            z = ca.DM(self._zsp, np.concatenate(head + (lbg, ubg) + lam).tolist())   # 2x faster than DM(ndarray)
+            out = np.array(step.call([z])[0].nonzeros())
+            st = step.stats()
             ret = st.get("return_status", "unknown")
-            xs = np.asarray(sol["x"]).ravel()
-            g = np.asarray(sol["g"]).ravel()
-            viol = float(max(np.max(lbg - g, initial=0), np.max(g - ubg, initial=0),
-                             np.max(lbx - xs), np.max(xs - ubx)))
+            viol = out[2 * nx + ng]
             if ret in _OK or (ret in _ACCEPT and viol < 1e-4):
                 status = STATUS_OK if (ret in _OK and not relax) else STATUS_ACCEPTABLE
                 break
         else:
-            return FrameResult(xs, quat_ref, np.zeros_like(xs), np.zeros(self.N_G), STATUS_FAILED, ret,
+            xs = out[0:nx]
+            return FrameResult(xs, quat_ref, np.zeros_like(xs), np.zeros(ng), STATUS_FAILED, ret,
                                int(st.get("iter_count", -1)), float("nan"), np.full((2, 3), np.nan),
                                time.perf_counter() - t0)
-        out = self.feat.fn(xs, R_ref.reshape(-1))
-        res = float(np.sqrt(np.mean(np.sum((np.asarray(out[0]) - tgt) ** 2, axis=1))))
-        quat = quat_from_w(quat_ref, xs[3:6])
-        return FrameResult(xs, quat, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, ret,
-                           int(st.get("iter_count", -1)), res, np.asarray(out[4]), time.perf_counter() - t0,
-                           np.asarray(out[2]), np.asarray(out[6]).ravel())
+        i = 2 * nx + ng + 1
+        return FrameResult(out[0:nx], out[i + 28:i + 32], out[nx:2 * nx], out[2 * nx:2 * nx + ng], status, ret,
+                           int(st.get("iter_count", -1)), float(out[i]), out[i + 1:i + 7].reshape(2, 3),
+                           time.perf_counter() - t0, out[i + 7:i + 25].reshape(2, 9), out[i + 25:i + 28])
+
+    def _bounds_cached(self, contact, anchors, relax, clearance) -> tuple[np.ndarray, np.ndarray]:
+        """``g_bounds`` memoised on its (few distinct) inputs; the arrays are shared, never written."""
+        anch = (False, False) if anchors is None else tuple(bool(np.isfinite(a).all()) for a in anchors)
+        key = (bool(contact[0]), bool(contact[1]), anch, relax,
+               None if clearance is None else (float(clearance[0]), float(clearance[1])))
+        b = self._gb.get(key)
+        if b is None:
+            if len(self._gb) > 4096:
+                self._gb.clear()
+            b = self._gb[key] = self.g_bounds(contact, anchors, relax, clearance)
+        return b
+
+
+_ZERO3, _ZERO4 = np.zeros(3), np.zeros(4)
+_ATTEMPTS_WARM = (("warm", False), ("cold", False), ("cold", True))
+_ATTEMPTS_COLD = (("cold", False), ("cold", True))
 
 
 def _quat_mat(q: np.ndarray) -> np.ndarray:
@@ -297,9 +463,10 @@ def _quat_mat(q: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def frame_solver(robot: LoadedRobot) -> FrameSolver:
-    """The cached per-frame solver of a robot (built once per process)."""
-    return FrameSolver(robot)
+def frame_solver(robot: LoadedRobot, constraints: bool | None = None) -> FrameSolver:
+    """The cached per-frame solver of a robot (built once per process; see ``FrameSolver``).
+    ``constraints`` defaults to ``robot.ik_constraints``."""
+    return FrameSolver(robot, robot.ik_constraints if constraints is None else constraints)
 
 
 class WindowSolver:

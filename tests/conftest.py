@@ -11,6 +11,10 @@ from pathlib import Path
 
 import pytest
 
+# the default run uses CasADi's SX virtual machine for the IK (compiling the NLP takes ~10 s per
+# config); tests that compile set PARCO_IK_JIT themselves
+os.environ.setdefault("PARCO_IK_JIT", "0")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_SAMPLE = REPO.parent / "shared" / "data" / "humanml3d_sample"
 

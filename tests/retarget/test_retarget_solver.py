@@ -1,6 +1,11 @@
 """Per-frame IK: recovers poses produced by the robot itself, honours bounds, fails loudly."""
 from __future__ import annotations
 
+import dataclasses
+import os
+import shutil
+
+import casadi as ca
 import mujoco
 import numpy as np
 import pytest
@@ -8,6 +13,7 @@ import pytest
 from retarget.robot_model import load_robot
 from retarget.robots import default_robot
 from retarget.scaling import yaw_frames
+from retarget import solver as S
 from retarget.solver import IKFailed, frame_solver, mat_to_quat, _quat_mat
 from retarget.trajectory import STATUS_FAILED
 
@@ -27,8 +33,8 @@ def _targets_of(rob, q, base=(0.0, 0.0, 0.3095)):
     return np.array([d.xpos[b] + d.xmat[b].reshape(3, 3) @ off for b, off in rob.keypoints])
 
 
-def _solve(rob, tgt, x_prev, contact=(False, False), q_prev=None, dq=10.0):
-    fs = frame_solver(rob)
+def _solve(rob, tgt, x_prev, contact=(False, False), q_prev=None, dq=10.0, fs=None):
+    fs = fs or frame_solver(rob)
     eye = np.eye(3)
     return fs.solve(0, tgt, np.array([1.0, 0, 0, 0]), x_prev, eye, np.stack([eye, eye]), eye,
                     np.array(contact), None, q_prev, dq, None)
@@ -92,3 +98,77 @@ def test_quaternion_helpers_round_trip():
         assert np.allclose(mat_to_quat(_quat_mat(q)), q, atol=1e-9)
     y = yaw_frames(np.array([[0.0, 1.0, -0.5]]))[0]
     assert np.allclose(y[:, 0], [0, 1, 0]) and np.allclose(y[:, 2], [0, 0, 1])
+
+
+def test_bounds_only_nlp_has_no_rows_and_recovers_the_pose(rob):
+    same = dataclasses.replace(rob, ik_constraints=False)
+    fs = frame_solver(same)
+    assert fs.n_g == 0 and frame_solver(rob).n_g == S.FrameSolver.N_G
+    q = np.zeros(rob.n)
+    names = list(rob.joint_names)
+    for name, v in (("l_sho_pitch", -0.8), ("r_el", -0.5), ("l_hip_pitch", -0.3), ("l_knee", 0.6),
+                    ("l_ank_pitch", 0.3)):
+        q[names.index(name)] = v
+    x_prev = np.r_[0.0, 0.0, 0.3095, np.zeros(3), np.zeros(rob.n)]
+    r = _solve(same, _targets_of(rob, q), x_prev, contact=(True, True), fs=fs)    # contacts have no rows here
+    assert r.status != STATUS_FAILED and r.residual < 3e-3 and r.lam_g.shape == (0,)
+    assert np.abs(r.x[6:][[names.index("l_sho_pitch"), names.index("r_el")]] - [-0.8, -0.5]).max() < 0.05
+
+
+def _tiny_nlp():
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 2)
+    return {"x": x, "p": p, "f": ca.sumsqr(x - p) + x[0] ** 4, "g": x[0] + x[1]}
+
+
+def _tiny_solve(solver):
+    return np.asarray(solver(x0=[0.0, 0.0], p=[0.3, -0.2], lbg=0.5, ubg=np.inf)["x"]).ravel()
+
+
+def test_compiled_functions_are_cached_and_match_the_sx_solve(tmp_path, monkeypatch):
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv(S.JIT_ENV, "1")
+    monkeypatch.setenv(S.JIT_CACHE_ENV, str(tmp_path))
+    prob = _tiny_nlp()
+    lib = S._compiled_library("tiny", prob)
+    assert lib is not None and lib.parent == tmp_path and S.JIT_STATUS["tiny"] == "compiled"
+    assert S._compiled_library("tiny", prob) == lib and S.JIT_STATUS["tiny"] == "cached"
+    assert [p.name for p in tmp_path.iterdir()] == [lib.name]             # no temporary files left
+    jit, sx = S._nlpsol("a", prob, S.IPOPT_COLD, lib), S._nlpsol("b", prob, S.IPOPT_COLD, None)
+    assert np.allclose(_tiny_solve(jit), _tiny_solve(sx), atol=1e-10)
+    assert _tiny_solve(sx).sum() > 0.5 - 1e-6                              # the row is honoured
+
+
+def test_no_or_broken_compiler_falls_back_to_sx(tmp_path, monkeypatch):
+    monkeypatch.setenv(S.JIT_CACHE_ENV, str(tmp_path))
+    prob = _tiny_nlp()
+    monkeypatch.setenv(S.JIT_ENV, "0")
+    assert S._compiled_library("t0", prob) is None and S.JIT_STATUS["t0"] == "off"
+    monkeypatch.setenv(S.JIT_ENV, "1")
+    monkeypatch.setattr(S.shutil, "which", lambda name: None)
+    assert S._compiled_library("t1", prob) is None and S.JIT_STATUS["t1"] == "no C compiler on PATH"
+    monkeypatch.setattr(S.shutil, "which", lambda name: "/bin/false")     # a compiler that always fails
+    assert S._compiled_library("t2", prob) is None and S.JIT_STATUS["t2"].startswith("compile failed")
+    assert not list(tmp_path.glob("**/*.so"))                              # nothing half-written
+    assert np.isfinite(_tiny_solve(S._nlpsol("t3", prob, S.IPOPT_COLD, None))).all()
+
+
+@pytest.mark.slow
+def test_compiled_frame_nlp_gives_the_sx_solution(rob, tmp_path, monkeypatch):
+    if os.environ.get(S.JIT_ENV) != "1":
+        pytest.skip("compiles the frame NLP (~10 s); run with PARCO_IK_JIT=1")
+    monkeypatch.setenv(S.JIT_CACHE_ENV, str(tmp_path))
+    monkeypatch.setenv(S.JIT_ENV, "1")
+    jit = S.FrameSolver(rob)
+    if jit.jit != "compiled":
+        pytest.skip(f"no compiled NLP: {jit.jit}")
+    monkeypatch.setenv(S.JIT_ENV, "0")
+    sx = S.FrameSolver(rob)
+    assert sx.jit == "off"
+    q = np.zeros(rob.n)
+    q[list(rob.joint_names).index("l_el")] = 0.7
+    x_prev = np.r_[0.0, 0.0, 0.3095, np.zeros(3), np.zeros(rob.n)]
+    a = _solve(rob, _targets_of(rob, q), x_prev, contact=(True, False), fs=jit)
+    b = _solve(rob, _targets_of(rob, q), x_prev, contact=(True, False), fs=sx)
+    assert a.ipopt_status == b.ipopt_status and a.iters == b.iters
+    assert np.abs(a.x - b.x).max() < 1e-8 and abs(a.residual - b.residual) < 1e-10
