@@ -103,6 +103,9 @@ def generate(text: str, *, seed: int | None = None, length_s: float | None = Non
 
 
 MIN_CANDIDATE_S = 1.0       # a candidate shorter than this (the CLI's shortest --length) is ranked last
+# ``run``'s sample count with the foot cleanup on: one batch of 4 costs ~40 ms more than one sample
+# and raised the seeds 0-9 pass rate of four prompt/length settings from 30/40 to 35/40 (docs/results.md)
+RUN_CANDIDATES = 4
 
 
 def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: float | None = None,
@@ -193,14 +196,19 @@ def _slug(text: str) -> str:
 def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: str | None = "virtual",
         baud: int = 2_000_000, seed: int | None = 0, length_s: float | None = None, balance: bool = True,
         render: bool = False, checkpoint: str | Path | None = None, force: bool = False,
-        realtime: bool = True, clean_feet: bool = True, candidates: int = 1,
+        realtime: bool = True, clean_feet: bool = True, candidates: int | None = None,
         echo: Callable[[str], None] | None = print) -> RunResult:
     """Run every stage, writing all contracts into ``out_dir``; raise ``StageFailed`` at the first failure.
 
     ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
     feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``.
     ``candidates > 1``: the generate stage samples that many in one batch and the cleanup stage
-    keeps the one ``select_candidate`` ranks first (its raw form is ``motion_raw.npz``)."""
+    keeps the one ``select_candidate`` ranks first (its raw form is ``motion_raw.npz``); default
+    ``RUN_CANDIDATES`` with the cleanup, 1 without."""
+    if candidates is None:
+        candidates = RUN_CANDIDATES if clean_feet else 1
+    if not (isinstance(candidates, int) and candidates >= 1):
+        raise BridgeError(f"--candidates is {candidates!r}; expected a whole number >= 1 (1 = a single sample)")
     if candidates > 1 and not clean_feet:
         raise BridgeError("--candidates ranks cleaned motions; drop --no-foot-cleanup or use --candidates 1")
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
@@ -327,9 +335,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--no-balance", action="store_true", help="retarget without the balance-aware mode")
     p.add_argument("--no-foot-cleanup", action="store_true",
                    help="retarget the model's raw motion (default: stance feet are planted first, parco.cleanup)")
-    p.add_argument("--candidates", type=int, default=1, metavar="N",
-                   help="sample N motions in one batch and keep the one whose pelvis stays closest to the planted "
-                        "feet (static balance; see parco.pipeline.select_candidate). Default 1")
+    p.add_argument("--candidates", type=int, default=None, metavar="N",
+                   help=f"sample N motions in one batch and keep the one whose pelvis stays closest to the planted "
+                        f"feet (static balance; parco.pipeline.select_candidate). Default {RUN_CANDIDATES} "
+                        f"(1 with --no-foot-cleanup)")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
     p.add_argument("--force", action="store_true", help="stream even if the balance check fails (dangerous on hardware)")

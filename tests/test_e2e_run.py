@@ -21,7 +21,7 @@ def test_parco_run_cli_writes_every_contract(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     for stage in ("generate", "cleanup", "retarget", "check", "stream", "total"):
         assert stage in proc.stdout
-    assert "feet planted" in proc.stdout
+    assert "feet planted" in proc.stdout and "candidate" in proc.stdout
     motion = HumanMotion.load(out / "motion.npz")
     raw = HumanMotion.load(out / "motion_raw.npz")
     assert "foot-contact cleanup" in motion.source and "cleanup" not in raw.source
@@ -52,6 +52,16 @@ def test_run_flags_turn_the_foot_cleanup_off():
     p = build_parser("parco run")
     assert p.parse_args(["walk"]).no_foot_cleanup is False
     assert p.parse_args(["walk", "--no-foot-cleanup"]).no_foot_cleanup is True
+    assert p.parse_args(["walk"]).candidates is None and p.parse_args(["walk", "--candidates", "1"]).candidates == 1
+
+
+@pytest.mark.parametrize("argv,needle", [(["--candidates", "0"], "whole number >= 1"),
+                                         (["--candidates", "3", "--no-foot-cleanup"], "--no-foot-cleanup")])
+def test_bad_candidate_options_are_one_line_errors(tmp_path, argv, needle):
+    from parco.cli import main
+
+    assert main(["run", "a person walks", "--out", str(tmp_path / "r"), "--stream", "none"] + argv) == 2
+    assert not (tmp_path / "r").exists()
 
 
 def test_candidates_come_from_one_seeded_batch_and_the_most_balanced_is_kept(torch_one_thread):
