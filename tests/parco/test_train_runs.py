@@ -157,3 +157,53 @@ def test_batched_tokenization_matches_clip_by_clip(trained):
     for feats, off, got in zip(clips, offsets, batched):
         ref = tokenize_clip(ckpt.vqvae, feats, ckpt.mean, ckpt.std, "humanml3d", "six", off)
         assert np.array_equal(ref, got)
+
+
+class _Two(torch.nn.Module):
+    """Two linear layers registered in either order (a model-code change that reorders parameters)."""
+
+    def __init__(self, swap: bool):
+        super().__init__()
+        torch.manual_seed(0)
+        a, b = torch.nn.Linear(3, 4), torch.nn.Linear(4, 2)
+        for name, mod in ((("b", b), ("a", a)) if swap else (("a", a), ("b", b))):
+            self.add_module(name, mod)
+
+    def forward(self, x):
+        return self.b(self.a(x))
+
+
+def _stepped(model):
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    model(torch.ones(5, 3)).sum().backward()
+    opt.step()
+    return opt
+
+
+def test_resume_matches_optimizer_state_by_parameter_name():
+    from parco.train.run_io import _match_names, _param_names
+
+    old = _Two(swap=False)
+    opt = _stepped(old)
+    data = {"optimizer": opt.state_dict(), "param_names": _param_names(old, opt)}
+    new = _Two(swap=True)
+    new_opt = torch.optim.AdamW(new.parameters(), lr=1e-2)
+    new_opt.load_state_dict(_match_names(data, _param_names(new, new_opt), Path("state.pt")))
+    for name, p in new.named_parameters():
+        ref = opt.state[dict(old.named_parameters())[name]]["exp_avg"]
+        assert torch.equal(new_opt.state[p]["exp_avg"], ref), name
+
+
+def test_resume_refuses_a_state_of_another_layout():
+    from parco.train.run_io import ResumeError, _match_names, _param_names
+
+    old = _Two(swap=False)
+    opt = _stepped(old)
+    legacy = {"optimizer": opt.state_dict()}                      # no names (older runs)
+    bigger = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 4), torch.nn.Linear(4, 2))
+    bigger_opt = torch.optim.AdamW(bigger.parameters())
+    with pytest.raises(ResumeError, match="start a new run directory"):
+        _match_names(legacy, _param_names(bigger, bigger_opt), Path("state.pt"))
+    named = legacy | {"param_names": _param_names(old, opt)}
+    with pytest.raises(ResumeError, match="does not match"):
+        _match_names(named, _param_names(bigger, bigger_opt), Path("state.pt"))
