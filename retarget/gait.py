@@ -281,6 +281,7 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
 
 CROUCH_M = 0.02         # balance mode, stepping clips: pelvis this far below its straight-leg height [m]
 CROUCH_SMOOTH_S = 2.0   # ... following the human's pelvis height averaged over this long [s]
+BEND_KNEES = True       # stepping clips: knee targets from the hip and ankle targets (``bend_knees``)
 KNEE_SHARE = 0.5        # knee targets move by this fraction of the pelvis shift
 
 
@@ -329,4 +330,35 @@ def shift_body(tg: Targets, d: np.ndarray, knee_share: float | None = None) -> T
         if n.endswith(("_ankle", "_foot")):
             continue
         pos[:, k, :2] += (share if n.endswith("_knee") else 1.0) * d
+    return dataclasses.replace(tg, pos=pos)
+
+
+def bend_knees(rob: LoadedRobot, tg: Targets) -> Targets:
+    """Knee targets where a two-link leg (the robot's hip -> knee -> ankle keypoint lengths) puts
+    them between the hip and ankle targets, bent forward along the foot heading.  The human's
+    knees (a nearly straight walking leg) pull the robot's knees straight and the pelvis up
+    against the crouch: measured, a 20 mm crouch target left the stance knee at its straight
+    limit and the swing foot 15 mm above the floor one frame before touch-down."""
+    import dataclasses
+
+    pos = tg.pos.copy()
+    names = tg.names
+    for s, side in enumerate(("L", "R")):
+        try:
+            kh, kk, ka = (names.index(f"{side}_{j}") for j in ("hip", "knee", "ankle"))
+        except ValueError:
+            continue
+        l1 = float(np.linalg.norm(rob.rest.pos[kk] - rob.rest.pos[kh]))
+        l2 = float(np.linalg.norm(rob.rest.pos[ka] - rob.rest.pos[kk]))
+        H, A = pos[:, kh], pos[:, ka]
+        u = A - H
+        d = np.linalg.norm(u, axis=1, keepdims=True)
+        u = u / np.maximum(d, 1e-9)
+        fwd = tg.foot_rot[:, s, :, 0]                                   # foot heading
+        fwd = fwd - np.sum(fwd * u, axis=1, keepdims=True) * u          # perpendicular to hip -> ankle
+        fwd = fwd / np.maximum(np.linalg.norm(fwd, axis=1, keepdims=True), 1e-9)
+        dd = np.clip(d, abs(l1 - l2) + 1e-6, l1 + l2)
+        a = (l1 ** 2 - l2 ** 2 + dd ** 2) / (2 * dd)
+        h = np.sqrt(np.maximum(l1 ** 2 - a ** 2, 0.0))
+        pos[:, kk] = H + a * u + h * fwd
     return dataclasses.replace(tg, pos=pos)

@@ -198,6 +198,8 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
             break
         targets = np.concatenate([c_star, np.full((T, 1), COM_WEIGHT)], axis=1)
         tg_solve = gait.shift_body(tg, c_star - c_ref) if SHIFT_BODY and stepping else tg
+        if gait.BEND_KNEES and stepping:
+            tg_solve = gait.bend_knees(rob, tg_solve)
         out = solve_frames(rob, tg_solve, fps, keep_going=keep_going, skip=skip, com_targets=targets,
                            clearance=swing_clearance(tg.contact), dq_max=balance_speed_bounds(rob, fps, tg.contact),
                            foot_anchors=foot_anchors)

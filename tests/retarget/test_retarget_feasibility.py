@@ -10,7 +10,7 @@ from retarget.api import retarget_motion
 from retarget.robot_model import load_robot
 from retarget.robots import default_robot
 from retarget.synthetic import synthetic_clip
-from retarget.gait import (SWING_TARGET_M, balance_speed_bounds, crouch, flat_feet, plan_footsteps, support_phases,
+from retarget.gait import (SWING_TARGET_M, balance_speed_bounds, bend_knees, crouch, flat_feet, plan_footsteps, support_phases,
                            swing_clearance, swing_lift)
 from retarget.retime import DS_MIN_S, MAX_RETIME, STEP_RETIME, ground_flight, resample, time_warp
 
@@ -164,6 +164,25 @@ def test_crouch_removes_the_pelvis_bob_and_caps_the_height():
     high[:, root, 2] += 1.0                                       # a pelvis far above the robot's reach
     _, dz_high = crouch(rob, dataclasses.replace(tg, pos=high), 0.02)
     assert np.ptp(dz_high + high[:, root, 2]) < 1e-12             # held at straight-leg height - 2 cm
+
+
+def test_bent_knee_targets_keep_the_robot_segment_lengths_and_point_forward():
+    rob = load_robot(default_robot())
+    tg = _stepping_targets(rob)
+    out, _ = crouch(rob, tg, 0.02)
+    out = bend_knees(rob, out)
+    for side in ("L", "R"):
+        kh, kk, ka = (tg.names.index(f"{side}_{j}") for j in ("hip", "knee", "ankle"))
+        l1 = np.linalg.norm(rob.rest.pos[kk] - rob.rest.pos[kh])
+        l2 = np.linalg.norm(rob.rest.pos[ka] - rob.rest.pos[kk])
+        H, K, A = out.pos[:, kh], out.pos[:, kk], out.pos[:, ka]
+        reach = np.linalg.norm(A - H, axis=1) < l1 + l2 - 1e-6
+        assert reach.any()
+        assert np.allclose(np.linalg.norm(K - H, axis=1)[reach], l1, atol=1e-9)
+        assert np.allclose(np.linalg.norm(A - K, axis=1)[reach], l2, atol=1e-9)
+        mid = 0.5 * (H + A)
+        fwd = np.einsum("ti,ti->t", K - mid, tg.foot_rot[:, "LR".index(side), :, 0])
+        assert np.all(fwd[reach] > 0)                                 # knees bend forward
 
 
 def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
