@@ -149,13 +149,31 @@ def ablations(rob) -> list[tuple[str, object, bool]]:
             ("same (mink's set)", same_problem(rob), False)]
 
 
-def run_ours(rob, tg, contacts: bool, clock) -> tuple[float, np.ndarray, float]:
+def run_ours(rob, tg, contacts: bool, clock, out: dict | None = None) -> tuple[float, np.ndarray, float]:
     if not contacts:
         tg = dataclasses.replace(tg, contact=np.zeros_like(tg.contact))
     t0 = clock()
     res = solve_frames(rob, tg, 20.0, keep_going=True)
     dt = clock() - t0
+    if out is not None:
+        out.update(res)
     return dt, keypoint_error_mm(rob, res["q"], res["base_pos"], res["base_quat"], tg.pos), float(np.mean(res["iters"]))
+
+
+def shared_objective(rob, tg, base_pos, base_quat, q) -> np.ndarray:
+    """Per frame, the objective both 'same' and mink minimise (the NLP's cost with mink's task set)."""
+    from retarget.solver import _quat_mat, features
+
+    fn, cfg = features(rob).fn, rob.cfg
+    w = np.array([k.weight for k in cfg.keypoints])
+    f = np.zeros(len(q))
+    for t in range(len(q)):
+        kp, torso, feet = fn(np.r_[base_pos[t], np.zeros(3), q[t]], _quat_mat(base_quat[t]).reshape(-1))[:3]
+        kp, torso, feet = np.asarray(kp), np.asarray(torso).ravel(), np.asarray(feet)
+        f[t] = (np.sum(w * np.sum((kp - tg.pos[t]) ** 2, axis=1)) + cfg.posture_weight * np.sum(q[t] ** 2)
+                + cfg.torso_weight * np.sum((torso - tg.torso_rot[t].reshape(-1)) ** 2)
+                + cfg.foot.weight * np.sum((feet - tg.foot_rot[t].reshape(2, 9)) ** 2))
+    return f
 
 
 def main() -> int:
@@ -179,7 +197,7 @@ def main() -> int:
     mk = MinkIK(rob, args.mink_iters)
     mink_setup_s = time.perf_counter() - t0
     print(f"robot {rob.name}: {rob.n} joints, {len(rob.keypoints)} keypoints; NLP build {build_s:.2f} s (once; "
-          f"compiled functions: {', '.join(f'{k} {v}' for k, v in JIT_STATUS.items() if '_' not in k)}), "
+          f"compiled functions: {', '.join(f'{k} {v}' for k, v in JIT_STATUS.items() if not k.endswith(('_warm', '_cold')))}), "
           f"mink setup {mink_setup_s:.2f} s; clock: {'process CPU' if args.cpu else 'wall'}")
     hdr = f"{'clip':<13}{'frames':>7} | {'product':>8}{'med mm':>7}{'p95 mm':>7}{'it':>4} | " \
           f"{'same':>6}{'med mm':>7}{'p95 mm':>7}{'it':>4} | {'mink':>6}{'med mm':>7}{'p95 mm':>7}{'it':>4} | " \
@@ -191,14 +209,19 @@ def main() -> int:
     keys = ("prod", "same", "mink")
     tot = {k: [0.0, [], []] for k in keys}
     F = 0
+    objective: list[tuple[np.ndarray, np.ndarray]] = []
     all_clips = clips(args.clips, not args.no_real)
     for name, joints in all_clips:
         tg = scale_motion(joints, 20.0, rob.cfg, rob.rest)
         T = len(joints)
-        row = {"prod": run_ours(rob, tg, True, clock), "same": run_ours(same, tg, False, clock)}
+        res_same: dict = {}
+        row = {"prod": run_ours(rob, tg, True, clock), "same": run_ours(same, tg, False, clock, res_same)}
         t0 = clock()
         qm, it_m = mk.solve(tg, 1.0 / 20.0)
         row["mink"] = (clock() - t0, keypoint_error_mm(rob, qm[:, 7:], qm[:, :3], qm[:, 3:7], tg.pos), it_m)
+        f_same = shared_objective(rob, tg, res_same["base_pos"], res_same["base_quat"], res_same["q"])
+        f_mink = shared_objective(rob, tg, qm[:, :3], qm[:, 3:7], qm[:, 7:])
+        objective.append((f_same, f_mink))
         cells = []
         for k in keys:
             dt, e, it = row[k]
@@ -218,6 +241,9 @@ def main() -> int:
         cells.append(f"{F / dt:>{w}.0f}{np.median(e):>7.2f}{np.percentile(e, 95):>7.2f}{it.mean():>4.1f}")
     print(f"{'all':<13}{F:>7} | " + " | ".join(cells) +
           f" | {tot['mink'][0] / tot['same'][0]:>8.2f}x{tot['mink'][0] / tot['prod'][0]:>9.2f}x")
+    fs_, fm_ = (np.concatenate([o[i] for o in objective]) for i in (0, 1))
+    print(f"shared objective (same vs mink): 'same' lower on {100 * np.mean(fs_ <= fm_ * (1 + 1e-9)):.0f}% of frames, "
+          f"mean {fs_.mean():.4e} vs {fm_.mean():.4e}")
     print(f"targets: 'same' >= 1.5x mink frames/s at no worse median and p95 error; >= 400 frames/s "
           f"(20x real time at 20 fps); product incl. build: {F / (tot['prod'][0] + build_s):.0f} frames/s")
     if args.ablation:
