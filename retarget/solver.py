@@ -26,6 +26,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -263,8 +264,9 @@ class FrameSolver:
 
     Each solve is one call of a CasADi Function wrapping ``nlpsol``: one packed input vector
     (initial guess, parameters, bounds, multipliers) and one packed output vector (solution,
-    multipliers, rows, residual, soles, foot rotations, COM, base quaternion), so a frame costs one
-    numpy->DM conversion instead of a dozen (each ~20 us).
+    multipliers, rows, residual, soles, foot rotations, COM, base quaternion), both numpy arrays
+    bound to the Function's buffer, so a frame converts nothing between numpy and CasADi (each
+    numpy->DM conversion costs ~20 us).
     """
 
     N_G = 21   # corners 8, sole z 2, sole xy 4, flat 4, separation 3 (sole, toe, heel pairs)
@@ -322,10 +324,19 @@ class FrameSolver:
         ng, n = self.n_g, robot.n
         sizes = [nx, 3 * K, 4, nx, 9, 18, 9, 4, 3, n, n, ng, ng, nx, ng]
         self._offsets = np.cumsum([0] + sizes)
-        self._zsp = ca.Sparsity.dense(int(sum(sizes)), 1)
         self._lo6, self._hi6 = np.full(6, -np.inf), np.full(6, np.inf)
         self._gb: dict = {}
         self._step = {kind: self._stepper(solver, sizes) for kind, solver in (("warm", self.warm), ("cold", self.cold))}
+        # zero-copy I/O: numpy arrays bound to the Functions' buffers (no numpy<->DM conversion per frame)
+        self._z = np.zeros(int(sum(sizes)))
+        self._out = np.zeros(int(self._step["warm"].nnz_out(0)))
+        self._buf = {}
+        for kind, step in self._step.items():
+            buf, trigger = step.buffer()
+            buf.set_arg(0, memoryview(self._z))
+            buf.set_res(0, memoryview(self._out))
+            self._buf[kind] = (buf, trigger)
+        self._lock = threading.Lock()
 
     def _stepper(self, solver: ca.Function, sizes: list[int]) -> ca.Function:
         """One frame as one Function: bounds from the previous pose and the speed bound, the initial
@@ -421,10 +432,14 @@ class FrameSolver:
                 lam = (warm.lam_x, warm.lam_g)
             else:
                 lam = (np.zeros(nx), np.zeros(ng))
-            step = self._step[kind]
-            z = ca.DM(self._zsp, np.concatenate(head + (lbg, ubg) + lam).tolist())   # 2x faster than DM(ndarray)
-            out = np.array(step.call([z])[0].nonzeros())
-            st = step.stats()
+            buf, trigger = self._buf[kind]
+            with self._lock:
+                np.concatenate(head + (lbg, ubg) + lam, out=self._z)
+                trigger()
+                if buf.ret():      # evaluation error (e.g. ill-posed bounds): re-run it to raise CasADi's message
+                    self._step[kind].call([ca.DM(self._z)])
+                out = self._out.copy()
+                st = buf.stats()
             ret = st.get("return_status", "unknown")
             viol = out[2 * nx + ng]
             if ret in _OK or (ret in _ACCEPT and viol < 1e-4):
