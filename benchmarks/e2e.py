@@ -39,7 +39,8 @@ def one_run(text: str, length: str, seed: int, out: Path, stream: str, cleanup: 
         m = re.match(r"\s+(\w+)\s+(?:FAILED after\s+)?([\d.]+) s", line)   # a failed stage's time counts too
         if m and m.group(1) in STAGES:
             times[m.group(1)] = float(m.group(2))
-        f = re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)
+        f = (re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)
+             or re.match(r"\s+cleanup\s+[\d.]+ s\s+candidate \d+ of \d+, (\d+) frames", line))
         if f:
             times["frames"] = int(f.group(1))
     return wall, times

@@ -250,8 +250,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
             i, cleaned, rep, scores = select_candidate(motion, robot_spec)
             motion[i].save(out / "motion_raw.npz")
             result.files["motion_raw"] = out / "motion_raw.npz"
-            pick = (f"candidate {i} of {candidates} (support distance "
-                    + " / ".join(f"{x:.3f}" for x in scores) + " m); ")
+            pick = (f"candidate {i} of {candidates}, {cleaned.n_frames} frames ({cleaned.duration_s:.1f} s) "
+                    "(support distance " + " / ".join(f"{x:.3f}" for x in scores) + " m); ")
             result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": scores}
         else:
             cleaned, rep = cleanup(motion, robot_spec)
