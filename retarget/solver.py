@@ -14,9 +14,11 @@ frame's base rotation: a local chart, smooth at ``w = 0``, re-centred every fram
          |sole_L xy - sole_R xy| >= min_separation                      (feet never cross)
 
 The NLP (SX graph, exact Hessian, MUMPS) is built once per robot and cached; every frame only
-changes parameters and bounds.  Primal and dual variables are warm-started from the previous
-frame (``warm_start_init_point``).  ``WindowSolver`` (windowed smoothing) and ``com_qp`` (the
-balance preview QP) serve ``retarget.window``.
+changes parameters and bounds.  Its functions are compiled to C once per generated source and
+cached on disk (``_compiled_library``; ``PARCO_IK_JIT=0`` keeps the SX virtual machine).  Primal
+and dual variables are warm-started from the previous frame (``warm_start_init_point``).
+``WindowSolver`` (windowed smoothing) and ``com_qp`` (the balance preview QP) serve
+``retarget.window``.
 """
 from __future__ import annotations
 
