@@ -2,11 +2,11 @@
 
 Runs the CLI in fresh interpreters (so model loading and imports are counted), once per seed,
 and prints one row per run (the stage it stopped at and why), then per-stage medians and the
-whole wall time.  ``--compare-cleanup`` runs every seed with and without the foot cleanup
-(``--no-foot-cleanup``) side by side.
+whole wall time.  ``--configs default,clean1,raw`` runs every seed in each configuration side by
+side (the default; the foot cleanup with a single sample; no foot cleanup).
 
     python benchmarks/e2e.py [--seeds 0-4] [--length 5 | --length model] [--text "..."]
-                             [--stream virtual|none] [--compare-cleanup]
+                             [--stream virtual|none] [--configs default,clean1,raw]
 """
 from __future__ import annotations
 
@@ -22,12 +22,17 @@ from pathlib import Path
 STAGES = ("generate", "cleanup", "retarget", "check", "stream", "total")
 
 
-def one_run(text: str, length: str, seed: int, out: Path, stream: str, cleanup: bool) -> tuple[float, dict]:
+# name -> extra `parco run` arguments
+CONFIGS = {"default": [], "clean1": ["--candidates", "1"], "raw": ["--no-foot-cleanup"]}
+LABELS = {"default": "default (foot cleanup, 4 candidates)", "clean1": "foot cleanup, 1 sample",
+          "raw": "no foot cleanup (raw model output)"}
+
+
+def one_run(text: str, length: str, seed: int, out: Path, stream: str, extra: list[str]) -> tuple[float, dict]:
     cmd = [sys.executable, "-m", "parco.cli", "run", text, "--out", str(out), "--seed", str(seed), "--stream", stream]
     if length != "model":
         cmd += ["--length", length]
-    if not cleanup:
-        cmd.append("--no-foot-cleanup")
+    cmd += extra
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -93,19 +98,24 @@ def main() -> None:
     ap.add_argument("--length", default="5", help="seconds, or 'model' to let the model decide (default 5)")
     ap.add_argument("--text", default="a person walks forward and waves with the left hand")
     ap.add_argument("--stream", default="virtual", help="virtual (real-time, default) or none")
-    ap.add_argument("--compare-cleanup", action="store_true", help="also run every seed with --no-foot-cleanup")
+    ap.add_argument("--configs", default="default",
+                    help=f"comma-separated, side by side: {', '.join(f'{k} ({v})' for k, v in LABELS.items())}")
+    ap.add_argument("--compare-cleanup", action="store_true", help="shorthand for --configs default,raw")
     args = ap.parse_args()
     seeds = list(range(args.runs)) if args.runs else _seeds(args.seeds)
-    configs = [("foot cleanup on (default)", True)] + ([("foot cleanup off", False)] if args.compare_cleanup else [])
-    results: dict[str, list] = {label: [] for label, _ in configs}
+    names = ["default", "raw"] if args.compare_cleanup else args.configs.split(",")
+    unknown = [n for n in names if n not in CONFIGS]
+    if unknown:
+        ap.error(f"unknown config(s) {', '.join(unknown)}; expected {', '.join(CONFIGS)}")
+    results: dict[str, list] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
-            for label, clean in configs:      # interleaved, so both see the same machine load
-                wall, times = one_run(args.text, args.length, seed, Path(tmp) / f"{seed}_{int(clean)}",
-                                      args.stream, clean)
-                results[label].append((seed, wall, times))
-    for label, _ in configs:
-        report(label, results[label], args)
+            for n in names:      # interleaved, so every configuration sees the same machine load
+                wall, times = one_run(args.text, args.length, seed, Path(tmp) / f"{seed}_{n}", args.stream,
+                                      CONFIGS[n])
+                results[n].append((seed, wall, times))
+    for n in names:
+        report(LABELS[n], results[n], args)
 
 
 if __name__ == "__main__":
