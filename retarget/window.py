@@ -10,7 +10,12 @@ a small QP (``retarget.solver.com_qp``) finds the COM path closest to it whose C
 ZMP ``c - (z_c / g) c''`` stay inside the polygons (a preview over the whole clip, L1 slack so it
 is always feasible); the per-frame IK is then re-run with a strong COM-tracking cost.  The robot
 shifts its weight over the stance foot and slows COM accelerations; the changes are reported as
-deviations from the human reference.
+deviations from the human reference.  Clips with single support (stepping, walking, turning) are
+walked as a crouched static gait: the footholds are planned first (``gait.plan_footsteps``, within
+reach), the COM plan is carried from foot centre to foot centre over them
+(``support_centre_path``), the body's and knees' targets follow the plan (``gait.crouch``,
+``gait.shift_body``, ``gait.bend_knees``), and the COM plan is redone over the real landings when a
+foot misses its foothold (``FOOTHOLD_ITERATIONS``).
 
 Smoothing (``solve_windows``):
 
@@ -176,7 +181,7 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     single = plan.sum(axis=1) == 1
     c_ref = com0[:, :2]
     step_shift = np.zeros((T, 2))
-    if gait.FOOTSTEPS:
+    if gait.FOOTSTEPS and stepping:
         tg, foot_anchors, feet_p, soles_p, step_shift = gait.plan_footsteps(rob, tg_steps, kp0, feet0, soles0)
         c_ref = c_ref + step_shift        # shortened steps: the body follows its feet
     foothold_moves = []
