@@ -104,7 +104,7 @@ def generate(text: str, *, seed: int | None = None, length_s: float | None = Non
 
 MIN_CANDIDATE_S = 1.0       # a candidate shorter than this (the CLI's shortest --length) is ranked last
 # ``run``'s sample count with the foot cleanup on: one batch of 4 costs ~40 ms more than one sample
-# and raised the seeds 0-9 pass rate of four prompt/length settings from 30/40 to 35/40 (docs/results.md)
+# and raised the seeds 0-9 pass rate of four prompt/length settings from 29/40 to 35/40 (docs/results.md)
 RUN_CANDIDATES = 4
 
 
@@ -112,6 +112,9 @@ def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: fl
                         checkpoint: str | Path | None = None) -> list:
     """``n`` raw ``HumanMotion`` samples of one prompt from one batched sampling call (seeded;
     candidate 0 is not the single-sample result of the same seed: the batch draws its own stream)."""
+    import warnings
+
+    import numpy as np
     import torch
 
     from parco.model_zoo import PromptError, clean_prompt, length_tokens
@@ -120,9 +123,11 @@ def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: fl
     if n < 1:
         raise PromptError(f"candidates must be >= 1, got {n}")
     model = load_model(checkpoint)
-    text, _ = clean_prompt(text)
+    text, warning = clean_prompt(text)
+    if warning:
+        warnings.warn(warning, stacklevel=2)
     n_tok = length_tokens(length_s, model.fps, model.vq.cfg.rate, model.transformer.cfg.max_tokens)
-    seed = int(seed) if seed is not None else int(torch.seed() % (2 ** 31))
+    seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
     cond = model.condition(text).repeat(n, 1)
     with torch.no_grad():
         res = sample(model.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
