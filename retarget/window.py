@@ -146,7 +146,7 @@ def support_centre_path(centre: np.ndarray, single: np.ndarray) -> np.ndarray:
     The robot carries its COM from foot to foot in double support and stands over the stance foot
     while the other swings -- with the COM kept only just inside the polygon (the human path
     pushed to the nearest edge) it trails 4-6 cm behind the stance foot and the swing foot cannot
-    reach a 7 cm step."""
+    reach a 7 cm step (measured)."""
     out = centre.copy()
     idx = np.flatnonzero(single)
     for a, b in zip(idx[:-1], idx[1:]):
