@@ -8,7 +8,11 @@ reference run in the same process, tokens/s (part tokens: 6 per step), peak RSS,
 whether the greedy tokens equal the fp32 reference's. "CPU s" is process CPU time (both
 threads), less sensitive to other load than wall time.
 
-    python benchmarks/sampler.py [--threads 2] [--repeats 3] [--batches 1,32] [--quick]
+    python benchmarks/sampler.py [--threads 2] [--repeats 3] [--batches 1,32] [--drafts int8,bf16] [--quick]
+
+Modes (``parco.sampling.sample``): ``KV cache fp32|bf16|int8`` (weights in that precision)
+and ``KV fp32, X draft`` (greedy draft decoding: X proposes up to 8 tokens, one fp32 pass
+verifies them, so the tokens are the fp32 ones by construction).
 
 ``--quick`` uses the small preset (for a smoke test). Timings are wall-clock medians
 (the B > 1 full-recompute reference runs once, without warm-up: it takes minutes); on a
@@ -71,6 +75,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batches", default="1,32", help="comma-separated batch sizes")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--drafts", default="int8,bf16", help="draft precisions for fp32-verified draft decoding ('' = none)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -91,11 +96,12 @@ def main() -> None:
         cond = torch.randn(B, cfg.cond_dim)
         t_ref, c_ref, ref = timed(lambda: reference_sample(model, cond, n), 1 if B > 1 else args.repeats, warmup=B == 1)
         rows.append(("full recompute fp32", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb()))
-        for precision in PRECISIONS:
-            t, c, res = timed(lambda: sample(model, cond, greedy=True, max_tokens=n, min_tokens=n,
-                                             precision=precision), args.repeats)
-            rows.append((f"KV cache {precision}", B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)),
-                         peak_rss_mb()))
+        modes = [(f"KV cache {p}", {"precision": p}) for p in PRECISIONS]
+        modes += [(f"KV fp32, {d} draft", {"draft": d}) for d in args.drafts.split(",") if d]
+        for name, kw in modes:
+            t, c, res = timed(lambda: sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, **kw),
+                              args.repeats)
+            rows.append((name, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb()))
     print()
     print(f"{'sampler':<24}{'B':>4}{'s/batch':>10}{'s/motion':>10}{'speed-up':>10}{'CPU s/mot':>11}"
           f"{'CPU spd-up':>11}{'tokens/s':>10}{'tokens==ref':>13}{'peak RSS MB':>13}")

@@ -46,8 +46,11 @@ trained embedded model (tested) but may differ on random weights.
 """
 from __future__ import annotations
 
+import threading
 import warnings
 import weakref
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -149,47 +152,128 @@ class DecodePlan:
 
     def step(self, tok: torch.Tensor | None, cond: torch.Tensor | None, cache, pos: int,
              dropout: float = 0.0) -> torch.Tensor:
-        """Position ``pos``: the condition token (``pos == 0``, ``cond (B, cond_dim)``) or the ids
-        ``tok (B, P)``. Writes keys/values at ``pos``; returns logits ``(B, P, K+1)`` float32."""
+        """Positions ``pos .. pos+n-1``: the condition token (``pos == 0``, ``cond (B, cond_dim)``,
+        n = 1) or the ids ``tok (B, P, n)``. Writes their keys/values into ``cache``; returns
+        logits ``(B, P, n, K+1)`` float32."""
         cfg = self.cfg
-        P, d, H = cfg.n_parts, cfg.d_model, cfg.n_heads
+        P, d = cfg.n_parts, cfg.d_model
         if pos == 0:
             cond = cond.float()
-            xs = [f(cond) + self.pos[0] for f in self.cond]
+            xs = [f(cond) + self.pos[0] for f in self.cond]               # P x (B, d)
+            B, n = cond.shape[0], 1
         else:
-            x = F.embedding(tok + self.offsets, self.tok) + self.pos[pos]   # (B, P, d)
-            xs = list(x.unbind(1))
-        B = xs[0].shape[0]
-        alpha = cfg.alpha
-        sdpa = F.scaled_dot_product_attention
-        for i, layer in enumerate(self.blocks):
-            if i and self.coord is not None:
-                coord = self.coord[i]
-                if cfg.fuse_variant == "paper":
-                    src = xs
-                else:
-                    src = [F.layer_norm(x, (d,), *c[0]) for x, c in zip(xs, coord)]
-                new = []
-                for p, (norm, fuse) in enumerate(coord):
-                    y = torch.cat(src[:p] + src[p + 1:], 1)
-                    for f in fuse:
-                        y = F.gelu(f(y))
-                    new.append(F.layer_norm(torch.add(xs[p], y, alpha=alpha), (d,), *norm)
-                               if cfg.fuse_variant == "paper" else torch.add(src[p], y, alpha=alpha))
-                xs = new
-            kvs = cache[i]
-            for p, (ln1, qkv, proj, ln2, fc, fc2) in enumerate(layer):
-                x = xs[p]
-                h = qkv(F.layer_norm(x, (d,), *ln1))                       # (B, 3d)
-                kv = kvs[p]
-                kv[:, :, :, pos] = h[:, d:].view(B, 2, H, d // H).transpose(0, 1)
-                y = sdpa(h[:, :d].view(B, H, 1, d // H), kv[0, :, :, :pos + 1], kv[1, :, :, :pos + 1],
-                         dropout_p=dropout)
-                y = proj(y.view(B, d))
-                x = x + (F.dropout(y, dropout) if dropout else y)
-                y = fc2(F.gelu(fc(F.layer_norm(x, (d,), *ln2))))
-                xs[p] = x + (F.dropout(y, dropout) if dropout else y)
-        return torch.stack([head(F.layer_norm(x, (d,), *ln)) for x, head, ln in zip(xs, self.head, self.ln_f)], 1)
+            B, _, n = tok.shape
+            x = F.embedding((tok + self.offsets[:, None]).transpose(0, 1), self.tok) + self.pos[pos:pos + n]
+            xs = [t.reshape(B * n, d) for t in x.unbind(0)]               # P x (B*n, d), rows (b, t)
+        if pos + n > cfg.block_size:
+            raise ValueError(f"positions up to {pos + n} exceed block_size {cfg.block_size}")
+        mask = None
+        if n > 1:  # new positions see the cache and the causal part of themselves
+            mask = torch.ones(n, pos + n, dtype=torch.bool, device=self.pos.device).tril(diagonal=pos)
+        src = self._coord_inputs(xs, 1)
+        logits: list[torch.Tensor | None] = [None] * P
+        args = (B, n, pos, mask, dropout, cache)
+        for i in range(cfg.n_layers):
+            new: list[torch.Tensor | None] = [None] * P
+            nxt: list[torch.Tensor | None] = [None] * P
+
+            def run(group, i=i, xs=xs, src=src, new=new, nxt=nxt):
+                for p in group:
+                    new[p] = x = self._part_layer(i, p, xs[p], src, *args)
+                    if i + 1 < cfg.n_layers:
+                        nxt[p] = self._coord_input(x, i + 1, p)
+                    else:
+                        head_ln = self.ln_f[p]
+                        logits[p] = self.head[p](F.layer_norm(x, (d,), *head_ln)).view(B, n, -1)
+
+            _run_groups(run, P)
+            xs, src = new, nxt
+        return torch.stack(logits, 1)
+
+    def _coord_input(self, x: torch.Tensor, layer: int, p: int) -> torch.Tensor | None:
+        """What part p contributes to the coordination before ``layer``: its normalised stream
+        (code variant) or the raw stream (paper variant); None without coordination."""
+        if self.coord is None or layer >= self.cfg.n_layers:
+            return None
+        if self.cfg.fuse_variant == "paper":
+            return x
+        return F.layer_norm(x, (self.cfg.d_model,), *self.coord[layer][p][0])
+
+    def _coord_inputs(self, xs: list[torch.Tensor], layer: int) -> list[torch.Tensor | None]:
+        return [self._coord_input(x, layer, p) for p, x in enumerate(xs)]
+
+    def _part_layer(self, i: int, p: int, x: torch.Tensor, src: list, B: int, n: int, pos: int,
+                    mask: torch.Tensor | None, dropout: float, cache) -> torch.Tensor:
+        """Coordination step (i >= 1) and block i of part p on ``x (B*n, d)``."""
+        cfg = self.cfg
+        d, H = cfg.d_model, cfg.n_heads
+        if i and self.coord is not None:
+            norm, fuse = self.coord[i][p]
+            y = torch.cat(src[:p] + src[p + 1:], 1)
+            for f in fuse:
+                y = F.gelu(f(y))
+            if cfg.fuse_variant == "paper":
+                x = F.layer_norm(torch.add(x, y, alpha=cfg.alpha), (d,), *norm)
+            else:
+                x = torch.add(src[p], y, alpha=cfg.alpha)
+        ln1, qkv, proj, ln2, fc, fc2 = self.blocks[i][p]
+        h = qkv(F.layer_norm(x, (d,), *ln1)).view(B, n, 3, H, d // H)
+        kv = cache[i][p]
+        kv[:, :, :, pos:pos + n] = h[:, :, 1:].permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(h[:, :, 0].transpose(1, 2), kv[0, :, :, :pos + n],
+                                           kv[1, :, :, :pos + n], attn_mask=mask, dropout_p=dropout)
+        y = proj(y.transpose(1, 2).reshape(B * n, d))
+        x = x + (F.dropout(y, dropout) if dropout else y)
+        y = fc2(F.gelu(fc(F.layer_norm(x, (d,), *ln2))))
+        return x + (F.dropout(y, dropout) if dropout else y)
+
+
+# ----- part-parallel execution -------------------------------------------------------------
+# On the CPU one small matmul runs on one core (MKL does not split a 0.3-4 MB matrix-vector
+# product), so a B = 1 step would stream the weights through one core. Inside ``sample`` the
+# parts of every layer are split over ``torch.get_num_threads()`` Python threads (the ops release
+# the GIL), each running its ops single-threaded: same ops, same results, all cores reading.
+_LOCAL = threading.local()
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _run_groups(run, n_parts: int) -> None:
+    workers = getattr(_LOCAL, "workers", 1)
+    if workers <= 1:
+        run(range(n_parts))
+        return
+    groups = [range(g, n_parts, workers) for g in range(workers)]
+    futures = [_POOL.submit(run, g) for g in groups[1:]]
+    run(groups[0])
+    for f in futures:
+        f.result()
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+@contextmanager
+def _part_parallel(device: torch.device, n_parts: int):
+    """Run the steps inside with the parts split over the intra-op threads (CPU only)."""
+    global _POOL
+    threads = torch.get_num_threads()
+    workers = min(threads, n_parts) if device.type == "cpu" and getattr(_LOCAL, "workers", 1) == 1 else 1
+    if workers <= 1:
+        yield
+        return
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < workers - 1:  # noqa: SLF001 - size check only
+            _POOL = ThreadPoolExecutor(max_workers=workers - 1, thread_name_prefix="parco-part",
+                                       initializer=_one_thread)
+    _LOCAL.workers = workers
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        _LOCAL.workers = 1
+        torch.set_num_threads(threads)
 
 
 _PLANS: "weakref.WeakKeyDictionary[ParCoTransformer, dict]" = weakref.WeakKeyDictionary()
@@ -230,13 +314,17 @@ def _choose(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: 
 @torch.no_grad()
 def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, top_k: int | None = None,
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
-           min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32") -> SampleResult:
+           min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
+           draft: str | None = None, draft_tokens: int = 8) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
     ``min_tokens == max_tokens`` every sample has exactly that length (a requested
     duration; the benchmark's "always 50 tokens"). Returned logits are unmasked.
     ``precision``: ``"fp32"`` (exact), ``"bf16"`` or ``"int8"`` weights (see the module doc).
+    ``draft``: greedy only, eval mode: a cheaper precision (``"int8"`` or ``"bf16"``) proposes up
+    to ``draft_tokens`` tokens, one ``precision`` pass over all of them verifies (see the module
+    doc); the tokens are those of plain greedy sampling in ``precision``.
     """
     cfg = model.cfg
     if cond.ndim != 2 or cond.shape[1] != cfg.cond_dim:
@@ -245,11 +333,24 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         raise ValueError(f"max_tokens must be in 0..{cfg.max_tokens}, got {max_tokens}")
     if not 0 <= min_tokens <= max_tokens:
         raise ValueError(f"min_tokens must be in 0..max_tokens ({max_tokens}), got {min_tokens}")
+    # part-parallel threads only without dropout (dropout masks would be drawn in thread order)
+    parallel = _part_parallel(cond.device if not (model.training and cfg.dropout) else torch.device("meta"),
+                              cfg.n_parts)
+    with parallel:
+        if draft is not None:
+            return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
+                                      return_logits, greedy)
+        return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
+                       return_logits, precision)
+
+
+def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision):
+    cfg = model.cfg
     plan = decode_plan(model, precision)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
     cache = plan.new_cache(B)
-    logits = plan.step(None, cond, cache, 0, drop)                         # (B_active, P, K+1)
+    logits = plan.step(None, cond, cache, 0, drop)[:, :, 0]                # (B_active, P, K+1)
     lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
     out = torch.full((B, P, max_tokens), cfg.pad_id, dtype=torch.long, device=dev)
     kept = torch.zeros(B, P, max_tokens, cfg.n_outputs, device=dev) if return_logits else None
@@ -271,11 +372,87 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         if bool(ended.any()):  # drop finished samples from the batch and the cache
             active, tok = active[live], tok[live]
             plan.keep(cache, live)
-        logits = plan.step(tok, None, cache, k + 1, drop)
+        logits = plan.step(tok[:, :, None], None, cache, k + 1, drop)[:, :, 0]
     l_max = int(lengths.max()) if B else 0
     out = out[:, :, :l_max]
     all_logits = kept[:, :, :steps] if kept is not None else None
     return SampleResult(out, lengths, model.part_names, all_logits)
+
+
+def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: str, draft: str, draft_tokens: int,
+                       max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool) -> SampleResult:
+    """Greedy decoding verified in ``precision`` with proposals from the ``draft`` precision.
+
+    Invariant at the top of a round: token k of every running row is decided, and both caches
+    hold exactly the inputs up to token k-1 (positions 0..k). The draft proposes tokens
+    k+1..k+g from its own cache; one verify pass feeds [token k, proposals k+1..k+g-1] at
+    positions k+1..k+g and yields the verified logits of tokens k+1..k+g. Tokens are decided
+    from the verified logits in order; the round ends after the first token that differs from
+    the proposal in any running row (the caches are then valid up to it, as the invariant
+    requires; later cache positions are overwritten before they are read)."""
+    cfg = model.cfg
+    if not greedy:
+        raise ValueError("draft decoding is greedy only; use greedy=True or draft=None")
+    if model.training:
+        raise ValueError("draft decoding needs the model in eval mode (no dropout)")
+    if draft not in PRECISIONS or draft == precision:
+        raise ValueError(f"draft must be a precision of {PRECISIONS} other than {precision!r}, got {draft!r}")
+    if draft_tokens < 1:
+        raise ValueError(f"draft_tokens must be >= 1, got {draft_tokens}")
+    verify, propose = decode_plan(model, precision), decode_plan(model, draft)
+    B, P, dev, end = cond.shape[0], cfg.n_parts, cond.device, cfg.end_id
+    cache_v, cache_d = verify.new_cache(B), propose.new_cache(B)
+    lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
+    out = torch.full((B, P, max_tokens), cfg.pad_id, dtype=torch.long, device=dev)
+    kept = torch.zeros(B, P, max_tokens, cfg.n_outputs, device=dev) if return_logits else None
+    active = torch.arange(B, device=dev)
+    steps = 0
+    if max_tokens == 0:
+        return SampleResult(out[:, :, :0], lengths, model.part_names, kept)
+    pending = verify.step(None, cond, cache_v, 0)                        # (B, P, 1, K+1): token 0
+    propose.step(None, cond, cache_d, 0)
+    proposals: list[torch.Tensor] = []
+    k = -1
+    while True:
+        for j in range(pending.shape[2]):                               # decide tokens k+1, k+2, ...
+            k += 1
+            steps = k + 1
+            logits = pending[:, :, j]
+            if kept is not None:
+                kept[active, :, k] = logits
+            if k < min_tokens:
+                logits = logits.clone()
+                logits[..., end] = float("-inf")
+            tok = logits.argmax(dim=-1)
+            ended = (tok == end).any(dim=1)
+            lengths[active[ended]] = k
+            live = ~ended
+            out[active[live], :, k] = tok[live]
+            if not bool(live.any()) or k + 1 == max_tokens:
+                l_max = int(lengths.max())
+                return SampleResult(out[:, :, :l_max], lengths, model.part_names,
+                                    kept[:, :, :steps] if kept is not None else None)
+            same = j < len(proposals) and bool(torch.equal(tok[live], proposals[j][live]))
+            if bool(ended.any()):
+                active, tok = active[live], tok[live]
+                pending, proposals = pending[live], [t[live] for t in proposals]
+                verify.keep(cache_v, live)
+                propose.keep(cache_d, live)
+            if not same:
+                break
+        # round: propose tokens k+1..k+g from token k, then verify them in one pass
+        g = min(draft_tokens, max_tokens - 1 - k)
+        proposals, inp = [], tok
+        for j in range(g):
+            dl = propose.step(inp[:, :, None], None, cache_d, k + 1 + j)[:, :, 0]
+            if k + 1 + j < min_tokens:
+                dl[..., end] = float("-inf")
+            inp = dl.argmax(dim=-1)
+            proposals.append(inp)
+            if bool((inp == end).any()):
+                break
+        feed = torch.stack([tok] + proposals[:-1], dim=2)                 # (B, P, g)
+        pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
 
 
 __all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "PRECISIONS", "OFFICIAL_EMPTY_CODE"]

@@ -144,3 +144,30 @@ def test_plan_is_rebuilt_when_weights_change():
         torch.testing.assert_close(after[:, :, 0], m(torch.zeros(2, 6, 0, dtype=torch.long), cond)[:, :, 0])
     with pytest.raises(ValueError, match="precision must be one of"):
         sample(m, cond, precision="fp8")
+
+
+@pytest.mark.parametrize("draft", ["int8", "bf16"])
+@pytest.mark.parametrize("B, draft_tokens, min_tokens", [(1, 8, 0), (8, 4, 0), (3, 8, 50), (5, 1, 7)])
+def test_draft_decoding_gives_the_tokens_and_logits_of_plain_greedy(model, draft, B, draft_tokens, min_tokens):
+    cond = torch.randn(B, COND, generator=torch.Generator().manual_seed(20 + B))
+    ref = sample(model, cond, min_tokens=min_tokens, return_logits=True)
+    got = sample(model, cond, min_tokens=min_tokens, return_logits=True, draft=draft, draft_tokens=draft_tokens)
+    assert torch.equal(got.tokens, ref.tokens) and torch.equal(got.lengths, ref.lengths)
+    # verified in fp32 over several positions at once (M = draft_tokens rows per matmul instead of 1):
+    # the same logits up to float32 rounding, 1e-5 of this sharp model's logit scale
+    scale = float(ref.logits.abs().max())
+    torch.testing.assert_close(got.logits, ref.logits, atol=1e-5 * scale, rtol=1e-5)
+
+
+def test_draft_decoding_rejects_what_it_cannot_do(model):
+    cond = torch.randn(1, COND)
+    with pytest.raises(ValueError, match="greedy only"):
+        sample(model, cond, greedy=False, draft="int8")
+    with pytest.raises(ValueError, match="other than 'fp32'"):
+        sample(model, cond, draft="fp32")
+    model.train()
+    try:
+        with pytest.raises(ValueError, match="eval mode"):
+            sample(model, cond, draft="int8")
+    finally:
+        model.eval()

@@ -117,8 +117,10 @@ def test_variants_run_and_kv_steps_match_full_forward(overrides):
         for precision in PRECISIONS:
             plan = decode_plan(model, precision)
             cache = plan.new_cache(2)
-            steps = [plan.step(None, cond, cache, 0)] + [plan.step(idx[:, :, k], None, cache, k + 1) for k in range(5)]
-            got = torch.stack(steps, 2)
+            steps = [plan.step(None, cond, cache, 0)] + [plan.step(idx[:, :, k:k + 1], None, cache, k + 1)
+                                                         for k in range(3)]
+            steps.append(plan.step(idx[:, :, 3:5], None, cache, 4))     # two positions at once
+            got = torch.cat(steps, 2)
             assert full.shape == got.shape == (2, P, 6, 65)
             if precision == "fp32":
                 torch.testing.assert_close(got, full, atol=1e-5, rtol=1e-5)

@@ -1,0 +1,88 @@
+"""Reduced-precision and draft decoding on the trained embedded model; part-parallel threads.
+
+The embedded default (parco/assets/default, trained) has greedy decisions whose top-2 logit
+margin is as small as ~1e-3 on ordinary prompts, below what bf16 or int8 weights can
+preserve (their logit error is ~1e-2). Draft decoding (a reduced-precision plan proposes,
+one fp32 pass verifies) keeps the fp32 greedy tokens exactly for any model; the plain
+reduced-precision plans keep every greedy decision that is not a near-tie.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from parco.config import TransformerConfig
+from parco.model_zoo import load_default
+from parco.sampling import decode_plan, sample
+from parco.transformer import ParCoTransformer
+
+PROMPTS = ["a person waves with the right hand", "a person walks forward and turns left", "someone jumps",
+           "a person sits down", "a person throws a ball with the right hand", "a person bows"]
+
+
+@pytest.fixture(scope="module")
+def trained():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    model = load_default()
+    cond = torch.cat([model.condition(p) for p in PROMPTS])
+    yield model.transformer, cond
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("draft", ["int8", "bf16"])
+def test_draft_decoding_keeps_the_greedy_tokens_of_the_trained_model(trained, draft):
+    model, cond = trained
+    ref = sample(model, cond)
+    assert len(set(ref.lengths.tolist())) > 1                      # the model stops on its own
+    got = sample(model, cond, draft=draft)
+    assert torch.equal(got.tokens, ref.tokens) and torch.equal(got.lengths, ref.lengths)
+    for b in range(len(PROMPTS)):                                 # B = 1, the benchmark's case
+        one = sample(model, cond[b:b + 1], draft=draft)
+        assert torch.equal(one.tokens[0], ref.tokens[b, :, :int(ref.lengths[b])])
+
+
+@pytest.mark.parametrize("precision, margin", [("bf16", 0.25), ("int8", 0.25)])
+def test_reduced_precision_keeps_every_greedy_decision_that_is_not_a_near_tie(trained, precision, margin):
+    """Teacher-forced on the fp32 greedy sequence (50 steps, End masked): wherever the fp32
+    top-2 logit margin is at least ``margin``, the reduced-precision argmax is the same."""
+    model, cond = trained
+    end = model.cfg.end_id
+    ref = sample(model, cond, max_tokens=50, min_tokens=50, return_logits=True)
+    plan = decode_plan(model, precision)
+    cache = plan.new_cache(cond.shape[0])
+    with torch.no_grad():
+        got = torch.cat([plan.step(None, cond, cache, 0)] +
+                        [plan.step(ref.tokens[:, :, k:k + 1], None, cache, k + 1) for k in range(49)], 2)
+    fp32 = ref.logits.clone()
+    fp32[..., end] = got[..., end] = float("-inf")
+    top2 = fp32.topk(2, dim=-1).values
+    clear = (top2[..., 0] - top2[..., 1]) >= margin
+    assert int(clear.sum()) > 0.75 * clear.numel()                 # most decisions are clear
+    assert torch.equal(got.argmax(-1)[clear], fp32.argmax(-1)[clear])
+
+
+def test_part_parallel_threads_give_the_single_thread_results():
+    torch.manual_seed(4)
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.ndim >= 2:
+                p.normal_(0.0, 0.3)
+    cond = torch.randn(3, 8, generator=torch.Generator().manual_seed(1))
+    n = torch.get_num_threads()
+    try:
+        results = {}
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            results[threads] = [sample(model, cond, return_logits=True),
+                                sample(model, cond, return_logits=True, draft="int8"),
+                                sample(model, cond, greedy=False, generator=torch.Generator().manual_seed(3))]
+            assert torch.get_num_threads() == threads              # restored after sampling
+        for threads in (2, 3):
+            for a, b in zip(results[1], results[threads]):
+                assert torch.equal(a.tokens, b.tokens) and torch.equal(a.lengths, b.lengths)
+                if a.logits is not None:
+                    assert torch.equal(a.logits, b.logits)
+    finally:
+        torch.set_num_threads(n)
