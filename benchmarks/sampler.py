@@ -65,6 +65,20 @@ def timed(fn, repeats: int, warmup: bool = True):
     return statistics.median(times), statistics.median(cpu), out
 
 
+def weight_mb_per_step(model: ParCoTransformer, precision: str) -> float:
+    """Weight bytes one decode step reads: block and FuseMLP matmul weights in ``precision``,
+    heads, biases and LayerNorms in fp32 (the condition projection runs once per sample)."""
+    size = {"fp32": 4, "bf16": 2, "int8": 1}[precision]
+    total = 0
+    for part in model.parts.values():
+        for name, p in part.named_parameters():
+            if name.startswith("cond_emb") or name.startswith("tok_emb"):
+                continue
+            matmul = p.ndim == 2 and not name.startswith("head")
+            total += p.numel() * (size if matmul else 4)
+    return total / 1e6
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -95,19 +109,20 @@ def main() -> None:
     for B in (int(b) for b in args.batches.split(",")):
         cond = torch.randn(B, cfg.cond_dim)
         t_ref, c_ref, ref = timed(lambda: reference_sample(model, cond, n), 1 if B > 1 else args.repeats, warmup=B == 1)
-        rows.append(("full recompute fp32", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb()))
-        modes = [(f"KV cache {p}", {"precision": p}) for p in PRECISIONS]
-        modes += [(f"KV fp32, {d} draft", {"draft": d}) for d in args.drafts.split(",") if d]
-        for name, kw in modes:
+        rows.append(("full recompute fp32", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb(), ""))
+        modes = [(f"KV cache {p}", {"precision": p}, f"{weight_mb_per_step(model, p):.0f}") for p in PRECISIONS]
+        modes += [(f"KV fp32, {d} draft", {"draft": d}, f"{weight_mb_per_step(model, d):.0f}+fp32/pass")
+                  for d in args.drafts.split(",") if d]
+        for name, kw, mb in modes:
             t, c, res = timed(lambda: sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, **kw),
                               args.repeats)
-            rows.append((name, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb()))
+            rows.append((name, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb(), mb))
     print()
     print(f"{'sampler':<24}{'B':>4}{'s/batch':>10}{'s/motion':>10}{'speed-up':>10}{'CPU s/mot':>11}"
-          f"{'CPU spd-up':>11}{'tokens/s':>10}{'tokens==ref':>13}{'peak RSS MB':>13}")
-    for name, B, t, c, t_ref, c_ref, same, rss in rows:
+          f"{'CPU spd-up':>11}{'tokens/s':>10}{'tokens==ref':>13}{'peak RSS MB':>13}{'weights MB/step':>17}")
+    for name, B, t, c, t_ref, c_ref, same, rss, mb in rows:
         print(f"{name:<24}{B:>4}{t:>10.3f}{t / B:>10.4f}{t_ref / t:>9.2f}x{c / B:>11.4f}{c_ref / c:>10.2f}x"
-              f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}")
+              f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}{mb:>17}")
     print(f"\npeak RSS is the process maximum so far (it holds the fp32 weights and the bf16 and int8 plan copies, "
           f"{4 * counts['trainable'] / 2**20:.0f} + ~{2 * counts['trainable'] / 2**20:.0f} + "
           f"~{counts['trainable'] / 2**20:.0f} MB); "
