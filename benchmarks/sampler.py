@@ -112,7 +112,7 @@ def main() -> None:
         rows.append(("full recompute fp32", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb(), ""))
         modes = [(f"KV cache {p}", {"precision": p}, f"{weight_mb_per_step(model, p):.0f}") for p in PRECISIONS]
         modes += [(f"KV fp32, {d} draft", {"draft": d}, f"{weight_mb_per_step(model, d):.0f}+fp32/pass")
-                  for d in args.drafts.split(",") if d]
+                  for d in args.drafts.split(",") if d and B == 1]   # a B = 1 mode (see parco.sampling)
         for name, kw, mb in modes:
             t, c, res = timed(lambda: sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, **kw),
                               args.repeats)

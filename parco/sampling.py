@@ -41,8 +41,23 @@ loops can call ``sample`` between optimiser steps. ``precision``:
   7-bit range). With B > 1 the activation scale is shared by the rows of a batch, so a
   sample's tokens can depend on its batch mates.
 
-The reduced-precision modes are approximations: they keep the greedy tokens of the
-trained embedded model (tested) but may differ on random weights.
+The reduced-precision modes are approximations. The trained embedded model has greedy
+decisions with top-2 logit margins near 1e-3, below their logit error, so they keep every
+greedy decision that is not such a near-tie (tested) but not every greedy token.
+
+**Draft decoding** (``draft="int8"`` or ``"bf16"``, greedy, eval mode): the draft plan
+proposes up to ``draft_tokens`` tokens from its own KV cache, then one ``precision`` pass
+over all of them (n positions at once, so the fp32 weights are read once per round instead
+of once per token) verifies them; tokens are accepted up to the first one that differs
+from the verified argmax, which replaces it. The result is the plain greedy result of
+``precision`` (logits equal up to float32 rounding). With B > 1 a round advances by the
+smallest acceptance among the rows, so it pays off at B = 1.
+
+**Threads.** On the CPU one small matrix-vector product runs on one core (MKL does not
+split a 0.3-4 MB matrix), so the parts of every layer are split over
+``torch.get_num_threads()`` Python threads, each running its ops with one intra-op thread
+(the ops release the GIL); same ops, same results. ``torch.get_num_threads()`` is restored
+afterwards. Not with dropout on (the masks would be drawn in thread order).
 """
 from __future__ import annotations
 
@@ -138,10 +153,11 @@ class DecodePlan:
         self.offsets = torch.arange(cfg.n_parts, device=self.pos.device) * cfg.vocab_size
 
     def new_cache(self, batch: int) -> list[list[torch.Tensor]]:
-        """Keys and values per layer and part: ``(2, B, H, block_size, head_dim)`` float32."""
+        """Keys and values per layer and part: ``(2, B, H, block_size, head_dim)`` float32, left
+        uninitialised (a step writes positions ``pos..pos+n-1`` before attention reads ``..pos+n-1``)."""
         cfg = self.cfg
         shape = (2, batch, cfg.n_heads, cfg.block_size, cfg.head_dim)
-        return [[torch.zeros(shape, device=self.pos.device) for _ in range(cfg.n_parts)] for _ in range(cfg.n_layers)]
+        return [[torch.empty(shape, device=self.pos.device) for _ in range(cfg.n_parts)] for _ in range(cfg.n_layers)]
 
     @staticmethod
     def keep(cache: list[list[torch.Tensor]], rows: torch.Tensor) -> None:
