@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -37,6 +38,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+os.environ.setdefault("PARCO_IK_JIT", "wait")   # time the compiled IK, not a run racing its compile
 
 from retarget.api import solve_frames  # noqa: E402
 from retarget.robot_model import load_robot  # noqa: E402

@@ -15,7 +15,8 @@ frame's base rotation: a local chart, smooth at ``w = 0``, re-centred every fram
 
 The NLP (SX graph, exact Hessian, MUMPS) is built once per robot and cached; every frame only
 changes parameters and bounds.  Its functions are compiled to C once per generated source and
-cached on disk (``_compiled_library``; ``PARCO_IK_JIT=0`` keeps the SX virtual machine).  Primal
+cached on disk (``_compiled_library``: by default in a background compile that a later run uses;
+``PARCO_IK_JIT=wait`` compiles first, ``PARCO_IK_JIT=0`` keeps the SX virtual machine).  Primal
 and dual variables are warm-started from the previous frame (``warm_start_init_point``).
 ``WindowSolver`` (windowed smoothing) and ``com_qp`` (the balance preview QP) serve
 ``retarget.window``.
@@ -65,7 +66,7 @@ _ACCEPT = {"Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded", "Search_
 
 
 # ---- compiled NLP functions (CasADi code generation + gcc, cached) ---------------------------
-JIT_ENV = "PARCO_IK_JIT"        # "0": never compile (SX virtual machine); otherwise compile once and cache
+JIT_ENV = "PARCO_IK_JIT"        # "background" (default), "wait" (or "1") or "0" (never compile); see _compiled_library
 JIT_CACHE_ENV = "PARCO_IK_CACHE"  # cache folder (default $XDG_CACHE_HOME/parco_bridge/ik, else ~/.cache/...)
 JIT_CFLAGS = ("-O1", "-fPIC", "-shared")   # -O1: ~10 s per NLP, runs as fast as -O2 (which takes ~40 s)
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad")
@@ -86,10 +87,14 @@ def _compiled_library(name: str, prob: dict) -> Path | None:
 
     The C source CasADi generates for the problem is hashed (with the CasADi version and the
     flags), so a cached library always matches the model, the config weights and the NLP layout;
-    nothing is compiled when a library with that hash exists.  Any failure falls back to the SX
-    virtual machine (same results, ~0.5 ms slower per frame); the reason is kept in ``JIT_STATUS``.
+    nothing is compiled when a library with that hash exists.  ``PARCO_IK_JIT``: ``background``
+    (default) starts a detached compile and solves this run on the SX virtual machine, so no run
+    waits for gcc; ``wait`` (or ``1``) compiles now (benchmarks); ``0`` never compiles.  Any failure
+    falls back to the SX virtual machine (same results, ~0.3 ms slower per frame); the reason is
+    kept in ``JIT_STATUS``.
     """
-    if os.environ.get(JIT_ENV, "1").strip().lower() in ("0", "no", "off", "false"):
+    mode = os.environ.get(JIT_ENV, "background").strip().lower()
+    if mode in ("0", "no", "off", "false"):
         JIT_STATUS[name] = "off"
         return None
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
@@ -108,6 +113,9 @@ def _compiled_library(name: str, prob: dict) -> Path | None:
     if lib.is_file():
         JIT_STATUS[name] = "cached"
         return lib
+    if mode not in ("1", "yes", "on", "true", "wait"):
+        _compile_in_background(name, cc, src, folder, key)
+        return None
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
@@ -121,6 +129,45 @@ def _compiled_library(name: str, prob: dict) -> Path | None:
         return None
     JIT_STATUS[name] = "compiled"
     return lib
+
+
+_BUILD_STALE_S = 900.0   # a build marker older than this is from a compile that died
+
+
+def _compile_in_background(name: str, cc: str, src: str, folder: Path, key: str) -> None:
+    """Start a detached, low-priority compile of ``src`` into ``folder/ik_<key>.so`` and return.
+
+    The default mode: a first run on a new machine (or a new config) solves on the SX virtual
+    machine at once instead of waiting ~10 s for gcc, and later runs find the library.  The source
+    file doubles as the build marker, so concurrent processes start one compile per key; the
+    library appears by an atomic rename, and the marker is removed whatever gcc does.
+    """
+    c_file = folder / f"ik_{key}.build.c"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(c_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            if time.time() - c_file.stat().st_mtime < _BUILD_STALE_S:
+                JIT_STATUS[name] = "compiling in background (another process)"
+                return
+            c_file.unlink(missing_ok=True)
+            fd = os.open(c_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        with os.fdopen(fd, "w") as f:
+            f.write(src)
+        so_tmp, lib = folder / f"ik_{key}.build.so", folder / f"ik_{key}.so"
+        nice = [shutil.which("nice"), "-n", "10"] if shutil.which("nice") else []
+        script = ('c="$1"; tmp="$2"; lib="$3"; shift 3; trap \'rm -f "$c" "$tmp"\' EXIT; '
+                  '"$@" >/dev/null 2>&1 && mv -f "$tmp" "$lib"')
+        cmd = ["sh", "-c", script, "sh", str(c_file), str(so_tmp), str(lib),
+               *nice, cc, *JIT_CFLAGS, str(c_file), "-o", str(so_tmp), "-lm"]
+        subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
+    except OSError as exc:
+        c_file.unlink(missing_ok=True)
+        JIT_STATUS[name] = f"background compile not started ({type(exc).__name__})"
+        return
+    JIT_STATUS[name] = "compiling in background (a later run uses it)"
 
 
 def _nlpsol(name: str, prob: dict, ipopt: dict, lib: Path | None) -> ca.Function:

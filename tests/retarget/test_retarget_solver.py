@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import time
 
 import casadi as ca
 import mujoco
@@ -172,3 +173,34 @@ def test_compiled_frame_nlp_gives_the_sx_solution(rob, tmp_path, monkeypatch):
     b = _solve(rob, _targets_of(rob, q), x_prev, contact=(True, False), fs=sx)
     assert a.ipopt_status == b.ipopt_status and a.iters == b.iters
     assert np.abs(a.x - b.x).max() < 1e-8 and abs(a.residual - b.residual) < 1e-10
+
+
+def test_background_compile_is_used_by_a_later_run(tmp_path, monkeypatch):
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv(S.JIT_CACHE_ENV, str(tmp_path))
+    monkeypatch.setenv(S.JIT_ENV, "background")
+    prob = _tiny_nlp()
+    assert S._compiled_library("bg", prob) is None                         # this run does not wait
+    assert S.JIT_STATUS["bg"].startswith("compiling in background")
+    assert S._compiled_library("bg2", prob) is None                        # one compile per source
+    assert S.JIT_STATUS["bg2"] == "compiling in background (another process)"
+    deadline = time.monotonic() + 60.0
+    while any(".build." in p.name for p in tmp_path.iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    lib = S._compiled_library("bg3", prob)
+    assert lib is not None and S.JIT_STATUS["bg3"] == "cached"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [lib.name]      # marker and temp file gone
+    assert np.allclose(_tiny_solve(S._nlpsol("bg4", prob, S.IPOPT_COLD, lib)),
+                       _tiny_solve(S._nlpsol("bg5", prob, S.IPOPT_COLD, None)), atol=1e-10)
+
+
+def test_failed_background_compile_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv(S.JIT_CACHE_ENV, str(tmp_path))
+    monkeypatch.setenv(S.JIT_ENV, "background")
+    monkeypatch.setenv("CC", "false")                                      # a compiler that always fails
+    assert S._compiled_library("bgf", _tiny_nlp()) is None
+    deadline = time.monotonic() + 30.0
+    while list(tmp_path.iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.iterdir()) == []
