@@ -275,13 +275,19 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         dev = quality.get("deviation", {})
         sup = quality.get("support", {})
         parts = [f"{traj.n_frames} frames on {traj.robot} ({quality.get('mode', '?')})"]
-        if isinstance(dev.get("keypoint_error_median_mm_after"), (int, float)):
+        pose = q.get("pose_error_mm", {}).get("median")
+        if balance and isinstance(pose, (int, float)):     # the path is re-planned: the pose is what is judged
+            parts.append(f"pose error median {pose:.1f} mm")
+        elif isinstance(dev.get("keypoint_error_median_mm_after"), (int, float)):
             parts.append(f"keypoint error median {dev['keypoint_error_median_mm_after']:.1f} mm")
         retime = quality.get("retime_factor")
         if isinstance(retime, (int, float)) and retime > 1.0:
             parts.append(f"slowed x{retime:.2f} for balance")
         if isinstance(sup.get("zmp_margin_min_mm_after"), (int, float)):    # None on a clip without support
             parts.append(f"min ZMP margin {sup['zmp_margin_min_mm_after']:.0f} mm")
+        path_dev = q.get("path_deviation_mm", {}).get("max")
+        if balance and isinstance(path_dev, (int, float)) and path_dev >= 10.0:
+            parts.append(f"path behind the human's by up to {path_dev / 10:.0f} cm")
         verdict = str(q.get("verdict", "")).split(":")[0]
         if verdict:
             parts.append(f"quality {verdict}")

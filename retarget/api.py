@@ -268,5 +268,5 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
                                      q=res["q_planned"], base_pos=res["base_pos"], base_quat=res["base_quat"],
                                      fps=fps_, status=res["status"], residual=traj.residual, reference=tg.pos,
                                      reference_names=tg.names, text=text)
-        summary["quality"] = summarize(scored, rob, contact=tg.contact)
+        summary["quality"] = summarize(scored, rob, contact=tg.contact, replanned_path=balance)
     return traj, summary

@@ -27,6 +27,12 @@ THRESHOLDS = {             # verdict: PASS when every one holds
     "joint_limit_violations": 0, "speed_violations": 0, "skate_median_mm_per_frame": 5.0,
     "penetration_max_mm": 5.0, "failed_frames": 0, "keypoint_error_median_frac_height": 0.1,
 }
+# When the root path was re-planned on purpose (balance mode: shorter steps, a COM plan), the world
+# keypoint error mostly measures how far the robot falls behind the human's path; the verdict then
+# judges the pose (keypoints relative to the root keypoint) with the same bound, and the path
+# deviation is reported beside it as a deviation from the human reference.
+REPLANNED_THRESHOLDS = {k: v for k, v in THRESHOLDS.items() if k != "keypoint_error_median_frac_height"} | {
+    "pose_error_median_frac_height": THRESHOLDS["keypoint_error_median_frac_height"]}
 
 
 def _fk_frames(rob: LoadedRobot, traj: JointTrajectory):
@@ -89,8 +95,14 @@ def _pct(x: np.ndarray, q: float) -> float:
     return float(np.percentile(x, q)) if x.size else 0.0
 
 
-def summarize(traj: JointTrajectory, rob: LoadedRobot, contact: np.ndarray | None = None) -> dict[str, Any]:
-    """Quality numbers of a trajectory (JSON-able); ``contact`` (T, 2) = human foot contacts."""
+def summarize(traj: JointTrajectory, rob: LoadedRobot, contact: np.ndarray | None = None, *,
+              replanned_path: bool = False) -> dict[str, Any]:
+    """Quality numbers of a trajectory (JSON-able); ``contact`` (T, 2) = human foot contacts.
+
+    ``replanned_path``: the retargeter moved the root path on purpose (balance mode), so the
+    verdict judges the pose error instead of the world keypoint error (``REPLANNED_THRESHOLDS``);
+    both, and the root's path deviation, are reported either way.
+    """
     kp, corners, soles = _fk_frames(rob, traj)
     fps = traj.fps
     valid = traj.status < STATUS_FAILED
@@ -110,6 +122,17 @@ def summarize(traj: JointTrajectory, rob: LoadedRobot, contact: np.ndarray | Non
             "per_keypoint_median": {n: round(_pct(err[:, i], 50) / 1000 / h, 4)
                                     for i, n in enumerate(traj.reference_names)}}
         out["keypoint_error_median_frac_height"] = round(_pct(e, 50) / 1000 / h, 4)
+        names = list(traj.reference_names)
+        if rob.cfg.root_keypoint in names and len(names) > 1:
+            r = names.index(rob.cfg.root_keypoint)
+            rel_kp, rel_ref = kp - kp[:, r:r + 1], traj.reference - traj.reference[:, r:r + 1]
+            pose = np.delete(np.linalg.norm(rel_kp - rel_ref, axis=2), r, axis=1)[valid].ravel() * 1000
+            out["pose_error_mm"] = {"median": round(_pct(pose, 50), 2), "p95": round(_pct(pose, 95), 2),
+                                    "max": round(float(pose.max(initial=0)), 2)}
+            out["pose_error_median_frac_height"] = round(_pct(pose, 50) / 1000 / h, 4)
+            dev = np.linalg.norm((kp[:, r, :2] - traj.reference[:, r, :2])[valid], axis=1) * 1000
+            out["path_deviation_mm"] = {"median": round(_pct(dev, 50), 2), "max": round(float(dev.max(initial=0)), 2),
+                                        "final": round(float(dev[-1]) if len(dev) else 0.0, 2)}
     lo, hi = rob.lower, rob.upper
     tol = 1e-6
     viol = (traj.q < lo - tol) | (traj.q > hi + tol)
@@ -145,14 +168,15 @@ def summarize(traj: JointTrajectory, rob: LoadedRobot, contact: np.ndarray | Non
     out["failed_frames"] = int((traj.status == STATUS_FAILED).sum())
     out["input_nan_frames"] = int((traj.status == STATUS_INPUT_NAN).sum())
     out["robot_height_m"] = round(h, 4)
+    out["thresholds"] = dict(REPLANNED_THRESHOLDS if replanned_path else THRESHOLDS)
     out["verdict"] = verdict(out)
     return out
 
 
 def verdict(q: dict[str, Any]) -> str:
-    """One line: PASS/FAIL and each threshold with its measured value."""
+    """One line: PASS/FAIL and each threshold (``q["thresholds"]``, default ``THRESHOLDS``) with its value."""
     parts, ok = [], True
-    for key, bound in THRESHOLDS.items():
+    for key, bound in q.get("thresholds", THRESHOLDS).items():
         val = q.get(key)
         if val is None:
             continue

@@ -48,3 +48,26 @@ def test_penetration_limits_and_speed_fail_the_verdict(rob):
     assert s["speed_violations"] >= 1
     assert s["verdict"].startswith("FAIL") and "penetration_max_mm" in s["verdict"]
     assert verdict({"failed_frames": 0}).startswith("PASS")
+
+
+def test_replanned_path_judges_the_pose_and_reports_the_path_deviation(rob):
+    from retarget.quality import _fk_frames
+
+    q = np.zeros((8, rob.n))
+    q[:, list(rob.joint_names).index("l_el")] = np.linspace(0.0, 0.8, 8)   # some arm motion
+    traj = _traj(rob, q)
+    kp = _fk_frames(rob, traj)[0]
+    behind = kp + np.array([0.2, 0.0, 0.0])                 # the human is 20 cm ahead, same pose
+    scored = JointTrajectory(rob.name, rob.model_hash, rob.joint_names, q, traj.base_pos, traj.base_quat,
+                             20.0, reference=behind, reference_names=np.array(rob.cfg.keypoint_names))
+    plain = summarize(scored, rob)
+    assert plain["keypoint_error_mm"]["median"] == pytest.approx(200.0, abs=0.01)
+    assert plain["verdict"].startswith("FAIL") and "keypoint_error_median_frac_height" in plain["verdict"]
+    replanned = summarize(scored, rob, replanned_path=True)
+    assert replanned["pose_error_mm"]["max"] < 1e-6
+    assert replanned["path_deviation_mm"]["median"] == pytest.approx(200.0, abs=0.01)
+    assert replanned["verdict"].startswith("PASS") and "pose_error_median_frac_height" in replanned["verdict"]
+    bent = behind.copy()
+    bent[:, 1:] += np.array([0.0, 0.0, 0.1])               # and a pose 10 cm off: the pose verdict fails
+    scored.reference[:] = bent
+    assert summarize(scored, rob, replanned_path=True)["verdict"].startswith("FAIL")
