@@ -57,7 +57,8 @@ smallest acceptance among the rows, so it pays off at B = 1.
 split a 0.3-4 MB matrix), so the parts of every layer are split over
 ``torch.get_num_threads()`` Python threads, each running its ops with one intra-op thread
 (the ops release the GIL); same ops, same results. ``torch.get_num_threads()`` is restored
-afterwards. Not with dropout on (the masks would be drawn in thread order).
+afterwards. Not with dropout on (the masks would be drawn in thread order), and not for
+int8 steps of fewer than 8 rows (one thread is faster there).
 """
 from __future__ import annotations
 
@@ -188,6 +189,9 @@ class DecodePlan:
             mask = torch.ones(n, pos + n, dtype=torch.bool, device=self.pos.device).tril(diagonal=pos)
         src = self._coord_inputs(xs, 1)
         logits: list[torch.Tensor | None] = [None] * P
+        # int8 matmuls on few rows are cheap enough that the threads' hand-offs cost more than
+        # they gain (measured: B = 1 int8 39 ms/step on one thread, 55 ms split over two)
+        split = self.precision != "int8" or B * n >= 8
         args = (B, n, pos, mask, dropout, cache)
         for i in range(cfg.n_layers):
             new: list[torch.Tensor | None] = [None] * P
@@ -202,7 +206,7 @@ class DecodePlan:
                         head_ln = self.ln_f[p]
                         logits[p] = self.head[p](F.layer_norm(x, (d,), *head_ln)).view(B, n, -1)
 
-            _run_groups(run, P)
+            _run_groups(run, P, split)
             xs, src = new, nxt
         return torch.stack(logits, 1)
 
@@ -254,9 +258,9 @@ _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
 
-def _run_groups(run, n_parts: int) -> None:
+def _run_groups(run, n_parts: int, split: bool = True) -> None:
     workers = getattr(_LOCAL, "workers", 1)
-    if workers <= 1:
+    if workers <= 1 or not split:
         run(range(n_parts))
         return
     groups = [range(g, n_parts, workers) for g in range(workers)]
