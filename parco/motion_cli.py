@@ -2,11 +2,15 @@
 
     parco motion import JOINTS_OR_VECS.npy -o motion.npz [--text TEXT] [--fps 20]
     parco motion info motion.npz
+    parco motion clean motion.npz -o clean.npz [--robot default|PATH.xml] [--json report.json]
 
 ``import`` detects the input by shape: (T, 22, 3) HumanML3D joints [m], (T, 21, 3) KIT-ML
 joints [mm], (T, 263) HumanML3D features or (T, 251) KIT-ML features (raw, not
 normalised; decoded with ``parco.features.decode`` and kept in ``features``). KIT-ML
 millimetres are converted to metres so every ``HumanMotion`` is in metres.
+
+``clean`` is the foot-contact cleanup stage of ``parco run`` on its own (``parco.cleanup``, with the
+stance thresholds of the robot's retarget config): stance feet planted, legs repaired by two-bone IK.
 """
 from __future__ import annotations
 
@@ -65,6 +69,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     imp.add_argument("--fps", type=float, default=None, help="frame rate [Hz] (default: the dataset's, 20 / 12.5)")
     info = sub.add_parser("info", help="print a HumanMotion's frames, fps, skeleton and text")
     info.add_argument("motion", help="HumanMotion .npz")
+    clean = sub.add_parser("clean", help="plant the stance feet (the cleanup stage of parco run)")
+    clean.add_argument("motion", help="HumanMotion .npz (SMPL-22)")
+    clean.add_argument("-o", "--output", required=True, help="cleaned HumanMotion .npz (written atomically)")
+    clean.add_argument("--robot", default="default",
+                       help="robot whose retarget config gives the stance thresholds: default or PATH.xml")
+    clean.add_argument("--json", default=None, metavar="PATH", help="also write the cleanup report as JSON")
     return parser
 
 
@@ -76,6 +86,16 @@ def main(args) -> int:
         motion.save(args.output)
         print(f"wrote {args.output}: {motion.n_frames} frames at {motion.fps:g} fps on {motion.skeleton}"
               + (" (with features)" if motion.features is not None else ""))
+        return 0
+    if args.action == "clean":
+        from parco.contract import save_json
+        from parco.pipeline import cleanup
+
+        cleaned, report = cleanup(HumanMotion.load(args.motion), args.robot)
+        cleaned.save(args.output)
+        if args.json:
+            save_json(args.json, report.to_dict())
+        print(f"wrote {args.output}: {report.summary()}")
         return 0
     m = HumanMotion.load(args.motion)
     height = m.joints[..., 1].max() - m.joints[..., 1].min()

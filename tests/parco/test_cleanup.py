@@ -234,3 +234,24 @@ def test_support_distance_is_the_pelvis_distance_from_the_planted_feet():
     stance = np.array([[True, True], [True, False], [False, False]])
     expect = np.mean([0.3, np.hypot(0.1, 0.3), np.hypot(0.1, 0.3)])
     assert support_distance(j, stance) == pytest.approx(expect)
+
+
+def test_motion_clean_cli_is_the_run_stage_on_its_own(tmp_path, capsys):
+    import json
+
+    from parco.cli import main as cli
+    from parco.pipeline import cleanup
+
+    joints, truth = _walk(drift=0.02)
+    src, out, js = tmp_path / "raw.npz", tmp_path / "clean.npz", tmp_path / "cleanup.json"
+    _motion(joints, truth).save(src)
+    assert cli(["motion", "clean", str(src), "-o", str(out), "--json", str(js)]) == 0
+    assert "feet planted" in capsys.readouterr().out
+    expected, report = cleanup(HumanMotion.load(src))
+    assert np.allclose(HumanMotion.load(out).joints, expected.joints, atol=1e-6)   # float32 on disk
+    assert json.loads(js.read_text()) == json.loads(json.dumps(report.to_dict()))
+    kit, bad = tmp_path / "kit.npz", tmp_path / "bad.npz"
+    HumanMotion(joints=np.zeros((5, 21, 3)), fps=12.5, skeleton="mmm21").save(kit)
+    assert cli(["motion", "clean", str(kit), "-o", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "SMPL-22" in err and not bad.exists()
