@@ -15,6 +15,8 @@ positions -> ``HumanMotion`` (SMPL-22, y up, metres, 20 fps). No network access.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -159,6 +161,32 @@ class TextToMotion:
         timings["decode_s"] = time.perf_counter() - t0
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
         return Generation(motion, tokens, seed if not greedy else None, timings)
+
+    def generate_batch(self, text: str, n: int, *, seed: int | None = None,
+                       length_s: float | None = None) -> list:
+        """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
+        reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream)."""
+        import torch
+
+        from parco.sampling import sample
+
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise PromptError(f"number of samples must be an integer >= 1, got {n!r}")
+        text, warning = clean_prompt(text)
+        if warning:
+            warnings.warn(warning, stacklevel=2)
+        n_tok = length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens)
+        seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
+        cond = self.condition(text).repeat(n, 1)
+        with torch.no_grad():
+            res = sample(self.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
+                         max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
+                         min_tokens=n_tok or 0)
+        out = []
+        for b in range(n):
+            m = self._decode(res.decode_ids(b), text, seed)
+            out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
+        return out
 
     def _decode(self, ids, text: str, seed):
         import torch

@@ -19,7 +19,6 @@ failing stage with a ``StageFailed`` error naming the stage.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import re
 import sys
 import time
@@ -112,32 +111,11 @@ def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: fl
                         checkpoint: str | Path | None = None) -> list:
     """``n`` raw ``HumanMotion`` samples of one prompt from one batched sampling call (seeded;
     candidate 0 is not the single-sample result of the same seed: the batch draws its own stream)."""
-    import warnings
+    from parco.model_zoo import PromptError
 
-    import numpy as np
-    import torch
-
-    from parco.model_zoo import PromptError, clean_prompt, length_tokens
-    from parco.sampling import sample
-
-    if n < 1:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise PromptError(f"candidates must be >= 1, got {n}")
-    model = load_model(checkpoint)
-    text, warning = clean_prompt(text)
-    if warning:
-        warnings.warn(warning, stacklevel=2)
-    n_tok = length_tokens(length_s, model.fps, model.vq.cfg.rate, model.transformer.cfg.max_tokens)
-    seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
-    cond = model.condition(text).repeat(n, 1)
-    with torch.no_grad():
-        res = sample(model.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
-                     max_tokens=n_tok if n_tok is not None else model.transformer.cfg.max_tokens,
-                     min_tokens=n_tok or 0)
-    out = []
-    for b in range(n):
-        m = model._decode(res.decode_ids(b), text, seed)
-        out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
-    return out
+    return load_model(checkpoint).generate_batch(text, n, seed=seed, length_s=length_s)
 
 
 def select_candidate(motions: list, robot="default") -> tuple[int, object, object, list[float]]:
