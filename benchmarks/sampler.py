@@ -8,11 +8,12 @@ reference run in the same process, tokens/s (part tokens: 6 per step), peak RSS,
 whether the greedy tokens equal the fp32 reference's. "CPU s" is process CPU time (both
 threads), less sensitive to other load than wall time.
 
-    python benchmarks/sampler.py [--threads 2] [--repeats 3] [--batches 1,32] [--drafts int8,bf16] [--quick]
+    python benchmarks/sampler.py [--threads 2] [--repeats 3] [--batches 1,32] [--drafts int8,bf16] [--quick] [--per-part]
 
 Modes (``parco.sampling.sample``): ``KV cache fp32|bf16|int8`` (weights in that precision)
 and ``KV fp32, X draft`` (greedy draft decoding: X proposes up to 8 tokens, one fp32 pass
-verifies them, so the tokens are the fp32 ones by construction).
+verifies them, so the tokens are the fp32 ones by construction). ``--per-part`` adds
+``KV fp32|bf16 per-part plan``: the plan layout before the stacked one (``per_part_layout``).
 
 ``--quick`` uses the small preset (for a smoke test). Timings are wall-clock medians
 (the B > 1 full-recompute reference runs once, without warm-up: it takes minutes); on a
@@ -36,7 +37,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402  (after the OpenMP setting)
 
 from parco.config import TransformerConfig, VQConfig  # noqa: E402
-from parco.sampling import PRECISIONS, decode_plan, sample  # noqa: E402
+from contextlib import nullcontext  # noqa: E402
+
+from parco.sampling import PRECISIONS, decode_plan, per_part_layout, sample  # noqa: E402
 from parco.transformer import ParCoTransformer  # noqa: E402
 from parco.vqvae import ParCoVQVAE  # noqa: E402
 
@@ -89,6 +92,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batches", default="1,32", help="comma-separated batch sizes")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--per-part", action="store_true",
+                    help="also time the per-part plan layout (the one before the stacked plan) in the same run")
     ap.add_argument("--drafts", default="int8,bf16", help="draft precisions for fp32-verified draft decoding ('' = none)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -105,17 +110,29 @@ def main() -> None:
     print(f"VQ-VAEs: {vqc['learnable']:,} learnable + {vqc['codebook']:,} codebook values")
     for precision in PRECISIONS:   # build (and cache) every plan before timing
         decode_plan(model, precision)
+    if args.per_part:
+        with per_part_layout():
+            for precision in ("fp32", "bf16"):
+                decode_plan(model, precision)
     rows = []
     for B in (int(b) for b in args.batches.split(",")):
         cond = torch.randn(B, cfg.cond_dim)
         t_ref, c_ref, ref = timed(lambda: reference_sample(model, cond, n), 1 if B > 1 else args.repeats, warmup=B == 1)
         rows.append(("full recompute fp32", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb(), ""))
         modes = [(f"KV cache {p}", {"precision": p}, f"{weight_mb_per_step(model, p):.0f}") for p in PRECISIONS]
+        if args.per_part:   # the layout before the stacked one, same run
+            modes[:0] = [(f"KV {p} per-part plan", {"precision": p, "layout": per_part_layout},
+                          f"{weight_mb_per_step(model, p):.0f}") for p in ("fp32", "bf16")]
         modes += [(f"KV fp32, {d} draft", {"draft": d}, f"{weight_mb_per_step(model, d):.0f}+fp32/pass")
                   for d in args.drafts.split(",") if d and B == 1]   # a B = 1 mode (see parco.sampling)
         for name, kw, mb in modes:
-            t, c, res = timed(lambda: sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, **kw),
-                              args.repeats)
+            layout = kw.pop("layout", nullcontext)
+
+            def run(kw=kw, layout=layout):
+                with layout():
+                    return sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, **kw)
+
+            t, c, res = timed(run, args.repeats)
             rows.append((name, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb(), mb))
     print()
     print(f"{'sampler':<24}{'B':>4}{'s/batch':>10}{'s/motion':>10}{'speed-up':>10}{'CPU s/mot':>11}"

@@ -130,7 +130,7 @@ def _ln(norm: torch.nn.LayerNorm):
 class DecodePlan:
     """The weights of one model arranged for one-position KV-cached steps in one precision."""
 
-    def __init__(self, model: ParCoTransformer, precision: str = "fp32"):
+    def __init__(self, model: ParCoTransformer, precision: str = "fp32", stacked: bool | None = None):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if precision == "int8" and model.pos_table.device.type != "cpu":
@@ -152,20 +152,55 @@ class DecodePlan:
         self.ln_f = [_ln(p.ln_f) for p in parts]
         self.head = [_fp32_linear(p.head) for p in parts]
         self.offsets = torch.arange(cfg.n_parts, device=self.pos.device) * cfg.vocab_size
+        # stacked layout: the parts' same-shaped weights of every layer stacked once, (P, in, out),
+        # so a layer runs as one batched matmul per weight and one LayerNorm / GELU / attention call
+        # over the (P, rows, d) activations (int8 has no batched fbgemm kernel: per part)
+        self.stacked = precision != "int8" if stacked is None else (stacked and precision != "int8")
+        if self.stacked:
+            self._stack(parts, precision)
 
-    def new_cache(self, batch: int) -> list[list[torch.Tensor]]:
-        """Keys and values per layer and part: ``(2, B, H, block_size, head_dim)`` float32, left
+    def _stack(self, parts, precision: str) -> None:
+        cfg = self.cfg
+        wdt = torch.bfloat16 if precision == "bf16" else torch.float32
+
+        def lin(layers, dt=wdt):
+            w = torch.stack([m.weight.detach().t() for m in layers]).to(dt).contiguous()   # (P, in, out)
+            b = None if layers[0].bias is None else torch.stack([m.bias.detach().float() for m in layers])[:, None]
+            return w, b
+
+        def ln(norms):
+            return (torch.stack([m.weight.detach() for m in norms])[:, None],
+                    torch.stack([m.bias.detach() for m in norms])[:, None], norms[0].eps)
+
+        self.s_blocks = []
+        for i in range(cfg.n_layers):
+            bl = [p.blocks[i] for p in parts]
+            self.s_blocks.append((ln([b.ln1 for b in bl]), lin([b.attn.qkv for b in bl]),
+                                  lin([b.attn.proj for b in bl]), ln([b.ln2 for b in bl]),
+                                  lin([b.mlp["fc"] for b in bl]), lin([b.mlp["proj"] for b in bl])))
+        self.s_coord = None
+        if cfg.fuse:
+            self.s_coord = [None] + [(ln([p.coord[str(i)].ln for p in parts]),
+                                      [lin([p.coord[str(i)].fuse[j] for p in parts])
+                                       for j in range(len(parts[0].coord[str(i)].fuse))])
+                                     for i in range(1, cfg.n_layers)]
+        self.s_ln_f = ln([p.ln_f for p in parts])
+        self.s_head = lin([p.head for p in parts], torch.float32)   # heads stay float32
+        P = cfg.n_parts
+        self.others = torch.tensor([[q for q in range(P) if q != p] for p in range(P)], device=self.pos.device)
+
+    def new_cache(self, batch: int) -> list[torch.Tensor]:
+        """Keys and values per layer: ``(2, P, B, H, block_size, head_dim)`` float32, left
         uninitialised (a step writes positions ``pos..pos+n-1`` before attention reads ``..pos+n-1``)."""
         cfg = self.cfg
-        shape = (2, batch, cfg.n_heads, cfg.block_size, cfg.head_dim)
-        return [[torch.empty(shape, device=self.pos.device) for _ in range(cfg.n_parts)] for _ in range(cfg.n_layers)]
+        shape = (2, cfg.n_parts, batch, cfg.n_heads, cfg.block_size, cfg.head_dim)
+        return [torch.empty(shape, device=self.pos.device) for _ in range(cfg.n_layers)]
 
     @staticmethod
-    def keep(cache: list[list[torch.Tensor]], rows: torch.Tensor) -> None:
+    def keep(cache: list[torch.Tensor], rows: torch.Tensor) -> None:
         """Keep only the batch rows where ``rows`` (B,) bool is set."""
-        for layer in cache:
-            for p, kv in enumerate(layer):
-                layer[p] = kv[:, rows]
+        for i, kv in enumerate(cache):
+            cache[i] = kv[:, :, rows]
 
     def step(self, tok: torch.Tensor | None, cond: torch.Tensor | None, cache, pos: int,
              dropout: float = 0.0) -> torch.Tensor:
@@ -187,6 +222,8 @@ class DecodePlan:
         mask = None
         if n > 1:  # new positions see the cache and the causal part of themselves
             mask = torch.ones(n, pos + n, dtype=torch.bool, device=self.pos.device).tril(diagonal=pos)
+        if self.stacked and not dropout:
+            return self._step_stacked(torch.stack(xs), B, n, pos, mask, cache)
         src = self._coord_inputs(xs, 1)
         logits: list[torch.Tensor | None] = [None] * P
         # int8 matmuls on few rows are cheap enough that the threads' hand-offs cost more than
@@ -209,6 +246,84 @@ class DecodePlan:
             _run_groups(run, P, split)
             xs, src = new, nxt
         return torch.stack(logits, 1)
+
+    # ----- stacked layout: (P, rows, d) activations, one op per layer for all parts ------------
+    def _mm(self, x: torch.Tensor, wb, sl: slice) -> torch.Tensor:
+        w, b = wb
+        w = w[sl]
+        if w.dtype != torch.float32:
+            y = torch.bmm(x.to(w.dtype), w).float()
+            return y if b is None else y.add_(b[sl])
+        return torch.bmm(x, w) if b is None else torch.baddbmm(b[sl], x, w)
+
+    @staticmethod
+    def _lns(x: torch.Tensor, norm, sl: slice) -> torch.Tensor:
+        w, b, eps = norm
+        return torch.addcmul(b[sl], F.layer_norm(x, x.shape[-1:], eps=eps), w[sl])
+
+    def _src_stacked(self, x: torch.Tensor, layer: int, sl: slice) -> torch.Tensor | None:
+        if self.s_coord is None or layer >= self.cfg.n_layers:
+            return None
+        if self.cfg.fuse_variant == "paper":
+            return x
+        return self._lns(x, self.s_coord[layer][0], sl)
+
+    def _step_stacked(self, x: torch.Tensor, B: int, n: int, pos: int, mask, cache) -> torch.Tensor:
+        cfg = self.cfg
+        P = cfg.n_parts
+        workers = min(getattr(_LOCAL, "workers", 1), P)
+        bounds = [round(g * P / workers) for g in range(workers + 1)]
+        slices = [slice(bounds[g], bounds[g + 1]) for g in range(workers)]
+        src = self._src_stacked(x, 1, slice(None))
+        for i in range(cfg.n_layers):
+            outs: list = [None] * workers
+
+            def run(g, i=i, x=x, src=src):
+                sl = slices[g]
+                y = self._layer_stacked(i, sl, x[sl] if workers > 1 else x, src, B, n, pos, mask, cache)
+                if i + 1 < cfg.n_layers:
+                    outs[g] = (y, self._src_stacked(y, i + 1, sl))
+                else:
+                    outs[g] = (self._mm(self._lns(y, self.s_ln_f, sl), self.s_head, sl), None)
+
+            if workers > 1:
+                futures = [_POOL.submit(run, g) for g in range(1, workers)]
+                run(0)
+                for f in futures:
+                    f.result()
+                x = torch.cat([o[0] for o in outs])
+                src = None if outs[0][1] is None else torch.cat([o[1] for o in outs])
+            else:
+                run(0)
+                x, src = outs[0]
+        return x.view(P, B, n, -1).transpose(0, 1)
+
+    def _layer_stacked(self, i: int, sl: slice, x: torch.Tensor, src, B: int, n: int, pos: int,
+                       mask, cache) -> torch.Tensor:
+        """Coordination step (i >= 1) and block i of the parts ``sl`` on ``x (Ps, B*n, d)``."""
+        cfg = self.cfg
+        d, H = cfg.d_model, cfg.n_heads
+        Ps, M = x.shape[0], x.shape[1]
+        if i and self.s_coord is not None:
+            norm, fuse = self.s_coord[i]
+            y = src[self.others[sl]].permute(0, 2, 1, 3).reshape(Ps, M, -1)   # (Ps, M, (P-1) d)
+            for f in fuse:
+                y = F.gelu(self._mm(y, f, sl))
+            if cfg.fuse_variant == "paper":
+                x = self._lns(torch.add(x, y, alpha=cfg.alpha), norm, sl)
+            else:
+                x = torch.add(src[sl], y, alpha=cfg.alpha)
+        ln1, qkv, proj, ln2, fc, fc2 = self.s_blocks[i]
+        h = self._mm(self._lns(x, ln1, sl), qkv, sl).view(Ps, B, n, 3, H, d // H)
+        kv = cache[i][:, sl]                                                   # (2, Ps, B, H, T, hd)
+        kv[:, :, :, :, pos:pos + n] = h[:, :, :, 1:].permute(3, 0, 1, 4, 2, 5)
+        q = h[:, :, :, 0].permute(0, 1, 3, 2, 4).reshape(Ps * B, H, n, d // H)
+        y = F.scaled_dot_product_attention(q, kv[0, :, :, :, :pos + n].flatten(0, 1),
+                                           kv[1, :, :, :, :pos + n].flatten(0, 1), attn_mask=mask)
+        y = self._mm(y.view(Ps, B, H, n, d // H).permute(0, 1, 3, 2, 4).reshape(Ps, M, d), proj, sl)
+        x = x + y
+        y = self._mm(F.gelu(self._mm(self._lns(x, ln2, sl), fc, sl)), fc2, sl)
+        return x + y
 
     def _coord_input(self, x: torch.Tensor, layer: int, p: int) -> torch.Tensor | None:
         """What part p contributes to the coordination before ``layer``: its normalised stream
@@ -238,7 +353,7 @@ class DecodePlan:
                 x = torch.add(src[p], y, alpha=cfg.alpha)
         ln1, qkv, proj, ln2, fc, fc2 = self.blocks[i][p]
         h = qkv(F.layer_norm(x, (d,), *ln1)).view(B, n, 3, H, d // H)
-        kv = cache[i][p]
+        kv = cache[i][:, p]
         kv[:, :, :, pos:pos + n] = h[:, :, 1:].permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(h[:, :, 0].transpose(1, 2), kv[0, :, :, :pos + n],
                                            kv[1, :, :, :pos + n], attn_mask=mask, dropout_p=dropout)
@@ -303,14 +418,30 @@ def _signature(model: ParCoTransformer) -> tuple:
     return tuple((id(p), p.data_ptr(), p._version, p.dtype, p.device) for p in model.parameters())
 
 
+_LAYOUT = threading.local()
+
+
+@contextmanager
+def per_part_layout():
+    """Plans built and used inside run every part's ops separately (the layout before the stacked
+    one; for side-by-side benchmarks). Same results up to float32 rounding."""
+    before = getattr(_LAYOUT, "stacked", True)
+    _LAYOUT.stacked = False
+    try:
+        yield
+    finally:
+        _LAYOUT.stacked = before
+
+
 def decode_plan(model: ParCoTransformer, precision: str = "fp32") -> DecodePlan:
     """The cached plan of ``model`` in ``precision`` (rebuilt when a parameter changed)."""
     plans = _PLANS.setdefault(model, {})
     sig = _signature(model)
-    entry = plans.get(precision)
+    stacked = getattr(_LAYOUT, "stacked", True)
+    entry = plans.get((precision, stacked))
     if entry is None or entry[0] != sig:
         with torch.no_grad():
-            plans[precision] = entry = (sig, DecodePlan(model, precision))
+            plans[(precision, stacked)] = entry = (sig, DecodePlan(model, precision, stacked))
     return entry[1]
 
 
