@@ -26,9 +26,13 @@ samples in train() mode with dropout on; with a KV cache the dropout masks of ca
 positions are drawn once rather than once per pass).
 
 **Decoding plan.** The sampler does not call the modules: a :class:`DecodePlan` reads
-the weights of ``model.parts`` once and runs each step as plain functional ops (one
-position, per-part ``F.linear``; a step is bound by reading the weights, so the plan
-keeps per-op work minimal). Plans are cached per model and precision and rebuilt when
+the weights of ``model.parts`` once and runs each step as plain functional ops. In fp32
+and bf16 the plan stacks the six parts' same-shaped weights of every layer once into
+``(P, in, out)`` copies (the ModuleDict stays the owner; the plan is a cache), so a layer
+runs one batched matmul per weight and one LayerNorm / GELU / attention call over the
+``(P, rows, d)`` activations instead of one per part (paper preset, quiet: B = 1 fp32
+2.5 -> 2.1 s per motion); int8 (no batched fbgemm kernel) and steps with dropout run per
+part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side by side). Plans are cached per model and precision and rebuilt when
 any parameter changes (tensor identity, storage or in-place version), so training
 loops can call ``sample`` between optimiser steps. ``precision``:
 
@@ -55,7 +59,8 @@ smallest acceptance among the rows, so it pays off at B = 1.
 
 **Threads.** On the CPU one small matrix-vector product runs on one core (MKL does not
 split a 0.3-4 MB matrix), so the parts of every layer are split over
-``torch.get_num_threads()`` Python threads, each running its ops with one intra-op thread
+``torch.get_num_threads()`` Python threads (stacked layout: contiguous part slices, one
+batched op per slice), each running its ops with one intra-op thread
 (the ops release the GIL); same ops, same results. ``torch.get_num_threads()`` is restored
 afterwards. Not with dropout on (the masks would be drawn in thread order), and not for
 int8 steps of fewer than 8 rows (one thread is faster there).
@@ -606,4 +611,5 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
 
 
-__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "PRECISIONS", "OFFICIAL_EMPTY_CODE"]
+__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "per_part_layout", "PRECISIONS",
+           "OFFICIAL_EMPTY_CODE"]

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from parco.config import TransformerConfig
-from parco.sampling import OFFICIAL_EMPTY_CODE, decode_plan, sample
+from parco.sampling import OFFICIAL_EMPTY_CODE, decode_plan, per_part_layout, sample
 from parco.transformer import ParCoTransformer
 
 COND = 8
@@ -171,3 +171,19 @@ def test_draft_decoding_rejects_what_it_cannot_do(model):
             sample(model, cond, draft="int8")
     finally:
         model.eval()
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_stacked_plan_equals_the_per_part_plan(model, precision):
+    """The stacked layout (one batched op per layer for all parts) gives the per-part layout's
+    greedy tokens, lengths (samples leave the batch at varied steps) and logits."""
+    cond = torch.randn(5, COND, generator=torch.Generator().manual_seed(7))
+    stacked = sample(model, cond, precision=precision, return_logits=True)
+    with per_part_layout():
+        assert not decode_plan(model, precision).stacked
+        per_part = sample(model, cond, precision=precision, return_logits=True)
+    assert decode_plan(model, precision).stacked
+    assert len(set(stacked.lengths.tolist())) > 1
+    assert torch.equal(stacked.tokens, per_part.tokens) and torch.equal(stacked.lengths, per_part.lengths)
+    tol = 1e-5 if precision == "fp32" else 2e-2
+    torch.testing.assert_close(stacked.logits, per_part.logits, atol=tol, rtol=tol)
