@@ -185,5 +185,8 @@ def test_stacked_plan_equals_the_per_part_plan(model, precision):
     assert decode_plan(model, precision).stacked
     assert len(set(stacked.lengths.tolist())) > 1
     assert torch.equal(stacked.tokens, per_part.tokens) and torch.equal(stacked.lengths, per_part.lengths)
-    tol = 1e-5 if precision == "fp32" else 2e-2
-    torch.testing.assert_close(stacked.logits, per_part.logits, atol=tol, rtol=tol)
+    # float32 rounding of a different summation order, relative to the logit scale (|logit| up to ~6
+    # with these sharpened weights, 50 steps); bf16 rounds its matmul outputs to bfloat16
+    scale = float(per_part.logits.abs().max())
+    tol = 1e-5 * scale if precision == "fp32" else 2e-3 * scale
+    torch.testing.assert_close(stacked.logits, per_part.logits, atol=tol, rtol=0)
