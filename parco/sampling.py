@@ -31,7 +31,7 @@ and bf16 the plan stacks the six parts' same-shaped weights of every layer once 
 ``(P, in, out)`` copies (the ModuleDict stays the owner; the plan is a cache), so a layer
 runs one batched matmul per weight and one LayerNorm / GELU / attention call over the
 ``(P, rows, d)`` activations instead of one per part (paper preset, quiet: B = 1 fp32
-2.5 -> 2.1 s per motion); int8 (no batched fbgemm kernel) and steps with dropout run per
+2.68 -> 1.97 s per motion); int8 (no batched fbgemm kernel) and steps with dropout run per
 part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side by side). Plans are cached per model and precision and rebuilt when
 any parameter changes (tensor identity, storage or in-place version), so training
 loops can call ``sample`` between optimiser steps. ``precision``:
