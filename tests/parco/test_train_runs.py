@@ -103,18 +103,22 @@ def test_cli_missing_dataset_is_one_line_error(tmp_path, capsys):
     assert rc == 2 and len(err.splitlines()) == 1 and "train.txt" in err and "parco corpus build" in err
 
 
+def _torchrun_two_cpu(train_args: list[str]) -> None:
+    """``parco train ARGS`` under torchrun: 2 CPU processes, gloo, one thread each; must exit 0."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "parco.cli", "train", *train_args, "--device", "cpu", "--threads", "1", "--no-progress"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
 @pytest.mark.slow
 def test_ddp_two_cpu_processes_gloo(trained, tmp_path):
     root, data, _ = trained
     out = tmp_path / "ddp"
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[2]))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "parco.cli", "train", "t2m", "--data", str(data), "--vq", str(root / "vq" / "last"),
-           "--tokens", str(root / "tok"), "--out", str(out), "--preset", "tiny", "--batch", "4",
-           "--iters", "6", "--val-every", "3", "--log-every", "2", "--val-samples", "2", "--device", "cpu",
-           "--threads", "1", "--no-progress"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    _torchrun_two_cpu(["t2m", "--data", str(data), "--vq", str(root / "vq" / "last"),
+                       "--tokens", str(root / "tok"), "--out", str(out), "--preset", "tiny", "--batch", "4",
+                       "--iters", "6", "--val-every", "3", "--log-every", "2", "--val-samples", "2"])
     assert [r["step"] for r in _rows(out / "val.csv")] == ["0", "3", "6"]  # rank 0 writes once per event
     assert len(_rows(out / "train.csv")) == 3
     assert load_bundle(out / "last").extra["step"] == 6
@@ -133,13 +137,8 @@ def test_t2m_on_cuda_with_bf16_autocast(trained):
 def test_ddp_two_cpu_processes_gloo_vq(trained, tmp_path):
     _, data, _ = trained
     out = tmp_path / "ddp_vq"
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[2]))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "parco.cli", "train", "vq", "--data", str(data), "--out", str(out), "--preset", "tiny",
-           "--batch", "8", "--warmup", "2", "--iters", "4", "--val-every", "3", "--device", "cpu",
-           "--threads", "1", "--no-progress"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    _torchrun_two_cpu(["vq", "--data", str(data), "--out", str(out), "--preset", "tiny",
+                       "--batch", "8", "--warmup", "2", "--iters", "4", "--val-every", "3"])
     assert [r["step"] for r in _rows(out / "val.csv")] == ["0", "3", "6"]
 
 
