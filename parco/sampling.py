@@ -149,11 +149,7 @@ class DecodePlan:
         # the condition projection (once per sample) and the heads (0.5% of the bytes; they set
         # the logits directly) stay float32 in every precision
         self.cond = [_fp32_linear(p.cond_emb) for p in parts]
-        self.blocks = [[(_ln(p.blocks[i].ln1), lin(p.blocks[i].attn.qkv), lin(p.blocks[i].attn.proj),
-                         _ln(p.blocks[i].ln2), lin(p.blocks[i].mlp["fc"]), lin(p.blocks[i].mlp["proj"]))
-                        for p in parts] for i in range(cfg.n_layers)]
-        self.coord = [None] + [[(_ln(p.coord[str(i)].ln), [lin(f) for f in p.coord[str(i)].fuse]) for p in parts]
-                               for i in range(1, cfg.n_layers)] if cfg.fuse else None
+        self._parts, self._lin, self._per_part_built = parts, lin, False
         self.ln_f = [_ln(p.ln_f) for p in parts]
         self.head = [_fp32_linear(p.head) for p in parts]
         self.offsets = torch.arange(cfg.n_parts, device=self.pos.device) * cfg.vocab_size
@@ -163,6 +159,20 @@ class DecodePlan:
         self.stacked = precision != "int8" if stacked is None else (stacked and precision != "int8")
         if self.stacked:
             self._stack(parts, precision)
+        else:
+            self._build_per_part()
+
+    def _build_per_part(self) -> None:
+        """Per-part block and FuseMLP weights in this precision: the per-part layout, and the fallback
+        of a stacked plan for steps with dropout (built on the first such step, so a stacked bf16 plan
+        holds no second set of converted copies)."""
+        cfg, parts, lin = self.cfg, self._parts, self._lin
+        self.blocks = [[(_ln(p.blocks[i].ln1), lin(p.blocks[i].attn.qkv), lin(p.blocks[i].attn.proj),
+                         _ln(p.blocks[i].ln2), lin(p.blocks[i].mlp["fc"]), lin(p.blocks[i].mlp["proj"]))
+                        for p in parts] for i in range(cfg.n_layers)]
+        self.coord = [None] + [[(_ln(p.coord[str(i)].ln), [lin(f) for f in p.coord[str(i)].fuse]) for p in parts]
+                               for i in range(1, cfg.n_layers)] if cfg.fuse else None
+        self._per_part_built = True
 
     def _stack(self, parts, precision: str) -> None:
         cfg = self.cfg
@@ -229,6 +239,9 @@ class DecodePlan:
             mask = torch.ones(n, pos + n, dtype=torch.bool, device=self.pos.device).tril(diagonal=pos)
         if self.stacked and not dropout:
             return self._step_stacked(torch.stack(xs), B, n, pos, mask, cache)
+        if not self._per_part_built:           # before any part thread reads them
+            with torch.no_grad():
+                self._build_per_part()
         src = self._coord_inputs(xs, 1)
         logits: list[torch.Tensor | None] = [None] * P
         # int8 matmuls on few rows are cheap enough that the threads' hand-offs cost more than

@@ -190,3 +190,20 @@ def test_stacked_plan_equals_the_per_part_plan(model, precision):
     scale = float(per_part.logits.abs().max())
     tol = 1e-5 * scale if precision == "fp32" else 2e-3 * scale
     torch.testing.assert_close(stacked.logits, per_part.logits, atol=tol, rtol=0)
+
+
+def test_stacked_plan_builds_its_per_part_fallback_only_for_dropout_steps(model):
+    """A stacked plan holds no per-part weight copies until a step with dropout needs them; that
+    step (dropout ~0 here) gives the stacked step's logits."""
+    plan = decode_plan(model, "bf16")
+    assert plan.stacked and not plan._per_part_built
+    cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(3))
+    tok = torch.randint(0, 10, (2, model.cfg.n_parts, 1), generator=torch.Generator().manual_seed(4))
+    outs = []
+    for dropout in (0.0, 1e-12):
+        cache = plan.new_cache(2)
+        plan.step(None, cond, cache, 0, dropout=dropout)
+        outs.append(plan.step(tok, None, cache, 1, dropout=dropout))
+    assert plan._per_part_built
+    scale = float(outs[0].abs().max())
+    torch.testing.assert_close(outs[1], outs[0], atol=2e-3 * scale, rtol=0)   # bf16 outputs, other order
