@@ -130,8 +130,8 @@ def _channels(features: np.ndarray | None, n_frames: int) -> np.ndarray | None:
     return np.stack([features[:, lay.contacts_left].mean(axis=1), features[:, lay.contacts_right].mean(axis=1)], 1)
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Half-open [start, stop) runs of True."""
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open [start, stop) runs of True (also the retargeter's stance phases)."""
     m = np.r_[False, mask.astype(bool), False].astype(np.int8)
     edges = np.flatnonzero(np.diff(m))
     return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
@@ -156,10 +156,10 @@ def stance_mask(joints: np.ndarray, fps: float, features: np.ndarray | None = No
             on = stay[t] if on else enter[t]
             out[t, s] = on
         # a one-frame lift between two stances is noise; then drop stances too short to plant
-        for a, b in _runs(~out[:, s]):
+        for a, b in true_runs(~out[:, s]):
             if b - a == 1 and a > 0 and b < T:
                 out[a, s] = True
-        for a, b in _runs(out[:, s]):
+        for a, b in true_runs(out[:, s]):
             if b - a < cfg.min_stance_frames:
                 out[a:b, s] = False
     return out, ("contact channels" if chan is not None else "foot speed")
@@ -263,7 +263,7 @@ def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
     changed = np.zeros(T, bool)
     for s, side in enumerate(SIDES):
         hip, knee, ankle, toe = _leg(side)
-        runs = [r for r in (_trim_to_reach(j0, (hip, knee, ankle), a, b, cfg) for a, b in _runs(stance[:, s])) if r]
+        runs = [r for r in (_trim_to_reach(j0, (hip, knee, ankle), a, b, cfg) for a, b in true_runs(stance[:, s])) if r]
         stance[:, s] = False
         for a, b in runs:
             stance[a:b, s] = True
@@ -314,7 +314,7 @@ def clean_foot_contacts(motion, cfg: CleanupConfig = CleanupConfig()):
     report = CleanupReport(
         evidence=evidence,
         stance_frames=(int(stance[:, 0].sum()), int(stance[:, 1].sum())),
-        stances=(len(_runs(stance[:, 0])), len(_runs(stance[:, 1]))),
+        stances=(len(true_runs(stance[:, 0])), len(true_runs(stance[:, 1]))),
         skate_before_m_s=round(_interior_speed(j0, motion.fps, stance), 4),
         skate_after_m_s=round(_interior_speed(out, motion.fps, stance), 4),
         max_correction_m=round(max_corr, 4), frames_changed=int(changed.sum()), clamped_frames=clamped_total,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from parco.cleanup import true_runs
 from retarget.robot_model import LoadedRobot
 from retarget.scaling import Targets
 
@@ -101,7 +102,6 @@ def support_phases(contact: np.ndarray, fps: float, shift_s: float | None = None
     """(T, 2) contact mask for the balance plan: double-support frames within ``shift_s`` of a
     single-support phase are planned on the stance foot alone, so the COM is over it before the
     swing foot lifts and stays there until the swing foot has landed (the servos lag ~50 ms)."""
-    T = len(contact)
     k = int(np.ceil((SHIFT_S if shift_s is None else shift_s) * fps))
     single = contact.sum(axis=1) == 1
     out = contact.copy()
@@ -119,20 +119,6 @@ def support_phases(contact: np.ndarray, fps: float, shift_s: float | None = None
 
 FOOTSTEPS = True        # balance mode: stance feet held on planned footsteps, swing feet on a planned path
 SWING_TARGET_M = 0.03   # peak sole height of the planned swing path [m] (hard minimum: SWING_CLEARANCE_M)
-
-
-def _stance_runs(c: np.ndarray) -> list[tuple[int, int]]:
-    runs, t = [], 0
-    while t < len(c):
-        if not c[t]:
-            t += 1
-            continue
-        e = t
-        while e < len(c) and c[e]:
-            e += 1
-        runs.append((t, e))
-        t = e
-    return runs
 
 
 def _yaw_rot(yaw: float) -> np.ndarray:
@@ -215,7 +201,7 @@ def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarr
     all_steps = []
     for s in range(2):
         steps = []
-        for a, e in _stance_runs(tg.contact[:, s]):
+        for a, e in true_runs(tg.contact[:, s]):
             p = np.median(soles[a:e, s, :2], axis=0)
             hx = feet[a:e, s, [0, 3]].sum(axis=0)
             steps.append((a, e, p, float(np.arctan2(hx[1], hx[0]))))
