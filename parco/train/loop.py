@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from parco.contract import atomic_write_bytes
 
 
 def lr_at(step: int, base: float, *, warmup: int = 0, milestones: tuple[int, ...] = (), gamma: float = 0.05) -> float:
@@ -133,6 +135,20 @@ class CSVLog:
             return []
         with self.path.open() as f:
             return list(csv.DictReader(f))
+
+    def drop_after(self, step: int) -> int:
+        """Remove the rows logged after ``step`` (a resumed run logs those steps again); returns
+        how many were removed.  The file is rewritten atomically, so a crash keeps the old one."""
+        rows = self.read()
+        keep = [r for r in rows if not r.get("step", "").isdigit() or int(r["step"]) <= step]
+        if len(keep) == len(rows):
+            return 0
+        text = io.StringIO(newline="")
+        writer = csv.writer(text)
+        writer.writerow(self._fields)
+        writer.writerows([r.get(k, "") for k in self._fields] for r in keep)
+        atomic_write_bytes(self.path, lambda f: f.write(text.getvalue().encode()))
+        return len(rows) - len(keep)
 
 
 def _fmt(value) -> str:

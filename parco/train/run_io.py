@@ -12,7 +12,8 @@ Layout of ``<out>/``::
                         config.json with the model config and dataset statistics)
 
 Only the main process writes. ``resume`` restores the weights from ``last/`` and the
-optimizer, step and buffers from ``state.pt``, so a resumed run continues exactly. The
+optimizer, step and buffers from ``state.pt``, so a resumed run continues exactly; log rows
+written after that state (a run stopped between two saves) are dropped, since those steps run again. The
 optimizer state is matched to the parameters by name, so a run keeps resuming when the model
 code only reorders its parameters; a state that cannot be matched (e.g. written before the
 names were stored, by a model with a different parameter layout) is refused with a
@@ -84,6 +85,9 @@ class RunDir:
         for k, v in data.get("buffers", {}).items():
             if k in buffers:
                 buffers[k].copy_(v)
+        if self.is_main:  # rows logged after the saved state (a run stopped between saves) come again
+            for log in (self._train, self._val):
+                log.drop_after(int(data["step"]))
         return RunState(int(data["step"]), float(data["best"]), int(data["best_step"]))
 
 

@@ -80,6 +80,18 @@ def test_t2m_resume_repeats_uninterrupted_run(trained):
     b = load_bundle(resumed / "last").transformer.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert [r["step"] for r in _rows(resumed / "val.csv")] == ["0", "10", "20"]
+    assert [r["step"] for r in _rows(resumed / "train.csv")] == [r["step"] for r in _rows(straight / "train.csv")]
+
+
+def test_resume_drops_log_rows_written_after_the_saved_state(trained):
+    """A run stopped between two saves has logged steps that the resumed run does again."""
+    root, data, _ = trained
+    train_t2m(_t2m_cfg(root, data, "stopped", 10))
+    with (root / "stopped" / "train.csv").open("a", newline="") as f:   # what steps 11..15 had logged
+        csv.writer(f).writerow(["15", "0.001", "9.9", "0.1"])
+    resumed = train_t2m(_t2m_cfg(root, data, "stopped", 20), resume=True)
+    steps = [int(r["step"]) for r in _rows(resumed / "train.csv")]
+    assert steps == [5, 10, 15, 20] and float(_rows(resumed / "train.csv")[2]["loss"]) != 9.9
 
 
 def test_vq_resume_restores_codebook_statistics(trained):
