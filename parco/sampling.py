@@ -480,11 +480,43 @@ def _choose(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: 
     return torch.multinomial(probs, 1, generator=generator).view(z.shape[:-1])
 
 
+def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: float,
+                      generator: torch.Generator | None, end: int) -> torch.Tensor:
+    """The opt-in ``stop="mean"`` rule: one End decision per sample and step; ``(B, P)`` ids, all End or none.
+
+    ``q`` = each part's distribution as the official rule would draw from it (temperature, top-k;
+    End masked before ``min_tokens``), ``e = mean over parts of q[End]``. Categorical: the sample stops
+    with probability ``e`` (one uniform draw per sample, before the codes); otherwise every part draws
+    a code from its logits with End masked out (same temperature and top-k, over the codes).
+    Greedy: it stops when ``e > mean over parts of max_code q`` (End beats the parts' greedy codes on
+    the part-averaged probability, ties continue; ``q`` at temperature 1); otherwise each part takes its
+    best code.
+    """
+    codes = logits.clone()
+    codes[..., end] = float("-inf")
+    if greedy:
+        q = torch.softmax(logits, dim=-1)
+        stop = q[..., end].mean(dim=1) > q.masked_fill(torch.isinf(codes), 0.0).amax(dim=-1).mean(dim=1)
+        tok = codes.argmax(dim=-1)
+    else:
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0 for categorical sampling, got {temperature}")
+        z = logits / temperature
+        if top_k is not None:
+            if top_k < 1:
+                raise ValueError(f"top_k must be >= 1, got {top_k}")
+            z = z.masked_fill(z < torch.topk(z, min(top_k, z.shape[-1]), dim=-1).values[..., -1:], float("-inf"))
+        e = torch.softmax(z, dim=-1)[..., end].mean(dim=1)
+        stop = torch.rand(e.shape, generator=generator, device=e.device) < e
+        tok = _choose(codes, False, top_k, temperature, generator)
+    return tok.masked_fill(stop[:, None], end)
+
+
 @torch.no_grad()
 def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, top_k: int | None = None,
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
-           draft: str | None = None, draft_tokens: int = 8) -> SampleResult:
+           draft: str | None = None, draft_tokens: int = 8, stop: str = "any") -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -494,8 +526,12 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     ``draft``: greedy only, eval mode: a cheaper precision (``"int8"`` or ``"bf16"``) proposes up
     to ``draft_tokens`` tokens, one ``precision`` pass over all of them verifies (see the module
     doc); the tokens are those of plain greedy sampling in ``precision``.
+    ``stop``: ``"any"`` (official, default) or ``"mean"`` (opt-in, one End decision per step from the
+    part-averaged End probability; see :func:`_choose_mean_stop`; not with ``draft``).
     """
     cfg = model.cfg
+    if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
+        raise ValueError(f"stop must be 'any' or 'mean' (and 'any' with draft), got {stop!r}")
     if cond.ndim != 2 or cond.shape[1] != cfg.cond_dim:
         raise ValueError(f"cond must be (B, {cfg.cond_dim}), got {tuple(cond.shape)}")
     if not 0 <= max_tokens <= cfg.max_tokens:
@@ -510,10 +546,11 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
                                       return_logits, greedy)
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision)
+                       return_logits, precision, stop)
 
 
-def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision):
+def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
+            stop="any"):
     cfg = model.cfg
     plan = decode_plan(model, precision)
     drop = cfg.dropout if model.training else 0.0
@@ -531,7 +568,8 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             kept[active, :, k] = logits
         if k < min_tokens:
             logits[..., cfg.end_id] = float("-inf")
-        tok = _choose(logits, greedy, top_k, temperature, generator)         # (B_active, P)
+        tok = _choose(logits, greedy, top_k, temperature, generator) if stop == "any" else \
+            _choose_mean_stop(logits, greedy, top_k, temperature, generator, cfg.end_id)
         ended = (tok == cfg.end_id).any(dim=1)
         lengths[active[ended]] = k
         live = ~ended
