@@ -65,7 +65,8 @@ def read_names(path) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: split file missing; expected one clip name per line "
-                           f"(HumanML3D layout: train.txt, val.txt, test.txt)", path=path)
+                           f"(HumanML3D layout: train.txt, val.txt, test.txt; `parco corpus build DIR` writes one)",
+                            path=path)
     names = []
     for i, raw in enumerate(path.read_text().splitlines(), 1):
         name = raw.strip()

@@ -1,15 +1,11 @@
-"""Reading a dataset in the HumanML3D folder layout for training (minimal adapter).
+"""A dataset in the HumanML3D folder layout, as the training stages read it.
 
-Layout (the official one, §7; the embedded corpus writes the same)::
-
-    DIR/new_joint_vecs/<name>.npy   (T, D) float features
-    DIR/texts/<name>.txt            lines "caption#word/POS ...#start#end" (start/end in s, 0 = whole clip)
-    DIR/{train,val,test}.txt        one name per line
-    DIR/Mean.npy, DIR/Std.npy       (D,) normalisation statistics
-
-``load_split`` returns the clips of one split with their captions, in file order.
-Missing files raise ``DatasetError`` naming the path. The dataset kind
-("humanml3d" for 263-d, "kit" for 251-d) is inferred from the feature width.
+The files are read by ``parco.data.layout`` (the one reader of the layout, §7: split files,
+``texts/`` caption lines, ``Mean.npy``/``Std.npy``, ``new_joint_vecs/``), so training, the
+datasets of ``parco.data`` and the evaluation read a folder the same way and report a bad
+file with the same ``DatasetError``.  ``load_split`` returns the clips of one split with their
+captions, in file order; names without a feature file are skipped, as the official loaders do.
+The dataset kind ("humanml3d" for 263-d, "kit" for 251-d) is inferred from the feature width.
 """
 from __future__ import annotations
 
@@ -18,21 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from parco.errors import ParcoError
+from parco.data.layout import FEATURE_DIMS, Caption, DatasetError, dataset_fps, read_motion, read_names, \
+    read_stats, read_texts
 
-DIM_TO_DATASET = {263: "humanml3d", 251: "kit"}
-FPS = {"humanml3d": 20.0, "kit": 12.5}
-
-
-class DatasetError(ParcoError):
-    """A training dataset folder is missing files or holds malformed ones."""
-
-
-@dataclass(frozen=True)
-class Caption:
-    text: str
-    start_s: float = 0.0  # 0, 0 = the whole clip
-    end_s: float = 0.0
+DIM_TO_DATASET = {dim: kind for kind, dim in FEATURE_DIMS.items()}
 
 
 @dataclass
@@ -52,65 +37,41 @@ class Dataset:
 
     @property
     def fps(self) -> float:
-        return FPS[self.kind]
+        return dataset_fps(self.kind)
 
 
-def read_captions(path: Path) -> list[Caption]:
-    out = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        fields = line.strip().split("#")
-        if not fields or not fields[0].strip():
-            continue
-        start = end = 0.0
-        if len(fields) >= 4:
-            try:
-                start, end = float(fields[2] or 0), float(fields[3] or 0)
-            except ValueError:
-                raise DatasetError(f"{path}: bad time range in line {line!r}; expected 'caption#tokens#start#end'")
-            start, end = (0.0, 0.0) if np.isnan(start) or np.isnan(end) else (start, end)
-        out.append(Caption(fields[0].strip(), start, end))
-    return out
-
-
-def load_stats(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    root = Path(root)
-    for f in ("Mean.npy", "Std.npy"):
-        if not (root / f).is_file():
-            raise DatasetError(f"{root / f}: missing; a dataset folder needs Mean.npy and Std.npy")
-    mean = np.load(root / "Mean.npy", allow_pickle=False).astype(np.float32)
-    std = np.load(root / "Std.npy", allow_pickle=False).astype(np.float32)
-    return mean, np.where(std < 1e-8, 1.0, std).astype(np.float32)
+def _kind(root: Path) -> str:
+    """The dataset kind from the width of ``Mean.npy``."""
+    path = root / "Mean.npy"
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing; a dataset folder needs Mean.npy and Std.npy "
+                           f"(a corpus built by `parco corpus build` has them)", path=path)
+    width = int(np.load(path, mmap_mode="r", allow_pickle=False).shape[-1])
+    if width not in DIM_TO_DATASET:
+        raise DatasetError(f"{path}: feature width {width} unknown; expected 263 (HumanML3D) or 251 (KIT)", path=path)
+    return DIM_TO_DATASET[width]
 
 
 def load_split(root: str | Path, split: str, *, min_frames: int = 1, max_frames: int | None = None,
                limit: int | None = None) -> Dataset:
     """Clips of ``split`` with min_frames <= T (< max_frames when given) and at least one caption."""
     root = Path(root)
-    split_file = root / f"{split}.txt"
-    if not split_file.is_file():
-        raise DatasetError(f"{split_file}: missing split file; expected one clip name per line "
-                           f"(build a corpus with `parco corpus build DIR`)")
-    mean, std = load_stats(root)
-    names = [n.strip() for n in split_file.read_text().splitlines() if n.strip()]
+    names = read_names(root / f"{split}.txt")
+    kind = _kind(root)
+    mean, std = read_stats(root, kind)
     clips = []
     for name in names[:limit] if limit else names:
         feat_path, text_path = root / "new_joint_vecs" / f"{name}.npy", root / "texts" / f"{name}.txt"
         if not feat_path.is_file():
             continue  # the official loaders skip names without features as well
-        feats = np.load(feat_path, allow_pickle=False).astype(np.float32)
-        if feats.ndim != 2 or feats.shape[1] != mean.shape[0]:
-            raise DatasetError(f"{feat_path}: shape {feats.shape}, expected (T, {mean.shape[0]})")
+        feats = read_motion(feat_path, FEATURE_DIMS[kind])
         if len(feats) < min_frames or (max_frames is not None and len(feats) >= max_frames):
             continue
-        caps = read_captions(text_path) if text_path.is_file() else []
-        clips.append(Clip(name, feats, caps))
+        clips.append(Clip(name, feats, read_texts(text_path) if text_path.is_file() else []))
     if not clips:
         raise DatasetError(f"{root}: split {split!r} has no usable clips (frames >= {min_frames}"
-                           + (f", < {max_frames}" if max_frames else "") + ")")
-    kind = DIM_TO_DATASET.get(int(mean.shape[0]))
-    if kind is None:
-        raise DatasetError(f"{root}: feature width {mean.shape[0]} unknown; expected 263 (HumanML3D) or 251 (KIT)")
-    return Dataset(root, kind, mean, std, clips)
+                           + (f", < {max_frames}" if max_frames else "") + ")", path=root / f"{split}.txt")
+    return Dataset(root, kind, mean, np.where(std < 1e-8, 1.0, std).astype(np.float32), clips)
 
 
 def split_parts(x, dataset: str, partition: str = "six") -> dict:

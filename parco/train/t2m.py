@@ -29,7 +29,8 @@ from parco.contract import atomic_write_bytes
 from parco.train import loop
 from parco.train.ckpt import load_bundle, save_bundle
 from parco.train.run_io import RunDir
-from parco.train.source import FPS, load_split
+from parco.data.layout import dataset_fps
+from parco.train.source import load_split
 from parco.train.t2m_data import Vocab, make_batch, t2m_loss, token_accuracy
 from parco.train.tokenize import load_tokens, tokens_path
 
@@ -82,11 +83,11 @@ def build_items(token_file: Path, data: str, split: str, captions: dict[str, int
             continue
         whole = []
         for cap in clip.captions:
-            cid = captions.setdefault(cap.text, len(captions))
-            if cap.start_s == 0 and cap.end_s == 0:
+            cid = captions.setdefault(cap.caption, len(captions))
+            if cap.whole_clip:
                 whole.append(cid)
                 continue
-            piece = codes[:, int(cap.start_s * rate_fps):int(cap.end_s * rate_fps)]
+            piece = codes[:, int(cap.start * rate_fps):int(cap.end * rate_fps)]
             if piece.shape[1] > 0:
                 items.codes.append(piece)
                 items.captions.append([cid])
@@ -192,7 +193,7 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     if resume and run.has_state():
         state = run.resume(model, opt)
     net = dist.wrap(model)
-    meta = {"dataset": bundle.dataset, "vq_checkpoint": str(cfg.vq), "fps": FPS.get(bundle.dataset, 20.0),
+    meta = {"dataset": bundle.dataset, "vq_checkpoint": str(cfg.vq), "fps": dataset_fps(bundle.dataset),
             "train_items": len(train.codes), "val_items": len(val.codes), "captions": len(captions)}
 
     def evaluate_and_save() -> None:
