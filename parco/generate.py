@@ -48,6 +48,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--temperature", type=float, default=1.0)
+    p.add_argument("--stop", default="any", choices=["any", "mean"],
+                   help="stop rule: any (official: a sample ends when any part draws End) or mean (one End draw "
+                        "per step from the part-averaged End probability; parco.sampling.sample)")
+    p.add_argument("--candidates", type=int, default=1, metavar="N",
+                   help="sample N motions in one batch and keep the one the shipped corpus evaluator matches best "
+                        "with the text (clips under 1 s last; parco.pipeline.candidate_match). Default 1")
     p.add_argument("--save-tokens", default=None, metavar="TOKENS.npz", help="also save the sampled token ids")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: one motion gains nothing from more, and on a busy CPU "
@@ -71,6 +77,26 @@ def _load_feature(path: str):
     return feat.reshape(-1)
 
 
+def _best_candidate(model, text: str, args):
+    """``args.candidates`` samples in one batch; the best text match of the shipped corpus evaluator wins,
+    clips shorter than ``parco.pipeline.MIN_CANDIDATE_S`` last.  A ``Generation`` with ``candidate``/``match``."""
+    from parco.model_zoo import Generation
+    from parco.pipeline import MIN_CANDIDATE_S, candidate_match
+
+    t0 = time.perf_counter()
+    seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little") % (2 ** 31)
+    pool = model.generate_batch(text, args.candidates, seed=seed, length_s=args.length, top_k=args.top_k,
+                                temperature=args.temperature, stop=args.stop)
+    t1 = time.perf_counter()
+    match = candidate_match(text, pool)
+    if match is None:
+        raise ParcoError("--candidates needs HumanML3D-layout (263-value) features to rank with the corpus "
+                         "evaluator; this checkpoint's differ (use --candidates 1)")
+    i = max(range(len(pool)), key=lambda k: (pool[k].duration_s >= MIN_CANDIDATE_S, match[k]))
+    timings = {"sample_decode_s": t1 - t0, "rank_s": time.perf_counter() - t1}
+    return Generation(pool[i], {}, seed, timings, candidate=i, match=match)
+
+
 def main(args: argparse.Namespace) -> int:
     from parco.model_zoo import clean_prompt, length_tokens
 
@@ -89,6 +115,11 @@ def main(args: argparse.Namespace) -> int:
         raise ParcoError(f"--top-k must be >= 1, got {args.top_k}")
     if not args.temperature > 0:
         raise ParcoError(f"--temperature must be > 0, got {args.temperature}")
+    if args.candidates < 1:
+        raise ParcoError(f"--candidates must be >= 1 (1 = a single sample), got {args.candidates}")
+    if args.candidates > 1 and (args.greedy or args.text_feature or args.save_tokens):
+        raise ParcoError("--candidates N > 1 ranks categorical samples of a text; it cannot be combined with "
+                         "--greedy, --text-feature or --save-tokens (use --candidates 1)")
 
     import torch
 
@@ -101,8 +132,11 @@ def main(args: argparse.Namespace) -> int:
     if cond is None:
         model.encoder.encode(["warm up"])  # load the text model now so "load" and "encode" split cleanly
     t_load = time.perf_counter() - t0
-    gen = model.generate_full(text, seed=args.seed, length_s=args.length, greedy=args.greedy, cond=cond,
-                              top_k=args.top_k, temperature=args.temperature)
+    if args.candidates > 1:
+        gen = _best_candidate(model, text, args)
+    else:
+        gen = model.generate_full(text, seed=args.seed, length_s=args.length, greedy=args.greedy, cond=cond,
+                                  top_k=args.top_k, temperature=args.temperature, stop=args.stop)
     gen.motion.save(args.out)
     if args.save_tokens:
         import numpy as np
@@ -114,11 +148,15 @@ def main(args: argparse.Namespace) -> int:
                                                            "length": len(next(iter(gen.tokens.values())))})
     m = gen.motion
     seed = "greedy" if gen.seed is None else f"seed {gen.seed}"
-    print(f"wrote {args.out}: {m.n_frames} frames, {m.duration_s:.1f} s at {m.fps:g} fps ({seed})")
+    pick = (f", candidate {gen.candidate} of {args.candidates}, text match "
+            + " / ".join(f"{x:.3f}" for x in gen.match)) if gen.candidate is not None else ""
+    print(f"wrote {args.out}: {m.n_frames} frames, {m.duration_s:.1f} s at {m.fps:g} fps ({seed}{pick})")
     if not args.quiet:
         t = gen.timings
         total = (started or 0.0) + (time.perf_counter() - t0)
         startup = f"start-up {started:.2f} s, " if started is not None else ""
-        print(f"timing: {startup}load {t_load:.2f} s, encode {t['encode_text_s']:.2f} s, "
-              f"sample {t['sample_s']:.2f} s, decode {t['decode_s']:.2f} s, total {total:.2f} s", file=sys.stderr)
+        steps = (f"encode + sample + decode {t['sample_decode_s']:.2f} s ({args.candidates} candidates), "
+                 f"rank {t['rank_s']:.2f} s" if gen.candidate is not None else
+                 f"encode {t['encode_text_s']:.2f} s, sample {t['sample_s']:.2f} s, decode {t['decode_s']:.2f} s")
+        print(f"timing: {startup}load {t_load:.2f} s, {steps}, total {total:.2f} s", file=sys.stderr)
     return 0

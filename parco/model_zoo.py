@@ -89,6 +89,8 @@ class Generation:
     tokens: dict[str, np.ndarray]  # part name -> (L,) code ids
     seed: int | None
     timings: dict[str, float] = field(default_factory=dict)
+    candidate: int | None = None   # index of the kept sample when several were ranked (``parco generate --candidates``)
+    match: list | None = None      # every candidate's text match then (``parco.pipeline.candidate_match``)
 
 
 class TextToMotion:
@@ -127,7 +129,7 @@ class TextToMotion:
         return self.generate_full(text, seed=seed, length_s=length_s).motion
 
     def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, greedy: bool = False,
-                      cond=None, top_k: int | None = None, temperature: float = 1.0) -> Generation:
+                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = "any") -> Generation:
         import torch
 
         from parco.sampling import sample
@@ -153,7 +155,7 @@ class TextToMotion:
         max_tok = n_tok if n_tok is not None else self.transformer.cfg.max_tokens
         with torch.no_grad():
             res = sample(self.transformer, cond, greedy=greedy, generator=gen, top_k=top_k,
-                         temperature=temperature, max_tokens=max_tok, min_tokens=n_tok or 0)
+                         temperature=temperature, max_tokens=max_tok, min_tokens=n_tok or 0, stop=stop)
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
@@ -162,10 +164,11 @@ class TextToMotion:
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
         return Generation(motion, tokens, seed if not greedy else None, timings)
 
-    def generate_batch(self, text: str, n: int, *, seed: int | None = None,
-                       length_s: float | None = None) -> list:
+    def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
+                       top_k: int | None = None, temperature: float = 1.0, stop: str = "any") -> list:
         """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
-        reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream)."""
+        reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream).
+        ``top_k``, ``temperature``, ``stop``: as for ``parco.sampling.sample``."""
         import torch
 
         from parco.sampling import sample
@@ -181,7 +184,7 @@ class TextToMotion:
         with torch.no_grad():
             res = sample(self.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
                          max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
-                         min_tokens=n_tok or 0)
+                         min_tokens=n_tok or 0, top_k=top_k, temperature=temperature, stop=stop)
         out = []
         for b in range(n):
             m = self._decode(res.decode_ids(b), text, seed)

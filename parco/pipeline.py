@@ -118,17 +118,50 @@ def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: fl
     return load_model(checkpoint).generate_batch(text, n, seed=seed, length_s=length_s)
 
 
-def select_candidate(motions: list, robot="default") -> tuple[int, object, object, list[float]]:
-    """Clean every candidate and pick the most physically plausible one: the lowest
-    ``CleanupReport.support_distance_m`` (mean pelvis distance from the planted feet: the
-    static-balance measure a quasi-static robot gait needs), candidates shorter than
-    ``MIN_CANDIDATE_S`` last.  Returns (index, cleaned motion, its report, every score)."""
+# A candidate whose support distance exceeds the pool's best by more than this is "unbalanced" and ranked
+# after every balanced one whatever its text match (0.03 m: the gap between the mean support distance of
+# generated walks that pass `parco run` and of those that fail, 0.087 vs 0.117 m, parco.cleanup.support_distance)
+BALANCE_SLACK_M = 0.03
+
+
+def candidate_match(text: str, motions: list) -> list[float] | None:
+    """Text match of each candidate: cosine of the shipped corpus evaluator's text and motion embeddings
+    (``CorpusEvaluator.text_match``); None when the motions' features do not fit it (e.g. a KIT checkpoint)."""
+    from parco.eval.corpus_evaluator import shipped_evaluator
+
+    ev = shipped_evaluator()
+    feats = [m.features for m in motions]
+    if any(f is None or f.ndim != 2 or f.shape[1] != len(ev.mean) for f in feats):
+        return None
+    return [round(float(x), 4) for x in ev.text_match(text, feats)]
+
+
+def select_candidate(motions: list, robot="default", *, text: str | None = None,
+                     match: list[float] | None = None) -> tuple[int, object, object, list[float]]:
+    """Clean every candidate and pick one.  Balance score: ``CleanupReport.support_distance_m`` (mean
+    pelvis distance from the planted feet: the static-balance measure a quasi-static robot gait needs),
+    +1 for candidates shorter than ``MIN_CANDIDATE_S``.  Without ``text``/``match``: the lowest balance
+    score.  With them (``match`` = ``candidate_match(text, motions)``, computed from ``text`` if not
+    given): among the balanced candidates (score within ``BALANCE_SLACK_M`` of the best, so a short or
+    clearly unbalanced candidate still loses) the best text match, ties to the lower balance score.
+    Returns (index, cleaned motion, its report, every balance score)."""
     cfg = cleanup_config(robot)
     cleaned = [cleanup(m, robot, cfg=cfg) for m in motions]
     scores = [rep.support_distance_m + (1.0 if m.duration_s < MIN_CANDIDATE_S else 0.0)
               for m, (_, rep) in zip(motions, cleaned)]
-    i = min(range(len(scores)), key=scores.__getitem__)
+    if match is None and text is not None:
+        match = candidate_match(text, motions)
+    i = pick_candidate(scores, match)
     return i, cleaned[i][0], cleaned[i][1], scores
+
+
+def pick_candidate(scores: list[float], match: list[float] | None = None) -> int:
+    """``select_candidate``'s rule on precomputed balance ``scores`` (lower is better) and text ``match``
+    (higher is better; None: balance only)."""
+    if match is None:
+        return min(range(len(scores)), key=scores.__getitem__)
+    best = min(scores)
+    return min(range(len(scores)), key=lambda k: (scores[k] > best + BALANCE_SLACK_M, -match[k], scores[k]))
 
 
 def cleanup_config(robot="default"):

@@ -51,6 +51,17 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--part-accuracy", action="store_true", help="part accuracy on held-out prompts")
     p.add_argument("--left-right", type=int, default=0, metavar="N", help="left-right exchange on N prompts")
     p.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER), help="part classifier (.safetensors)")
+    g = p.add_argument_group("sampling of the generated motions (default: the official protocol, categorical, "
+                             "temperature 1, no top-k, a sample stops when any part draws End)")
+    g.add_argument("--temperature", type=float, default=1.0)
+    g.add_argument("--top-k", type=int, default=None)
+    g.add_argument("--greedy", action="store_true", help="argmax decoding")
+    g.add_argument("--stop", default="any", choices=["any", "mean"],
+                   help="stop rule: any (official) or mean (one End draw per step from the part-averaged End "
+                        "probability; parco.sampling.sample)")
+    g.add_argument("--rerank", type=int, default=1, metavar="N",
+                   help="part control only: N candidates per prompt, the one the product pipeline keeps "
+                        "(parco.pipeline.select_candidate with the corpus evaluator's text match)")
     p.add_argument("--train-evaluator", metavar="OUT", help="train a corpus evaluator on --dataset's train split")
     p.add_argument("--train-classifier", metavar="OUT", help="train a part classifier on --dataset's train split")
     p.add_argument("--steps", type=int, default=1500, help="training steps (evaluator / classifier)")
@@ -129,12 +140,24 @@ def _sources(args, bundle):
             out.append(S.VQReconSource(bundle))
         elif name == "model":
             if bundle.transformer is not None:
-                out.append(S.ModelSource(S.CheckpointGenerator(bundle), name=args.model_name))
+                out.append(S.ModelSource(S.CheckpointGenerator(bundle, **sampling_options(args)), name=args.model_name))
             elif args.source != "auto":
                 raise ParcoError(f"{args.checkpoint}: no transformer in this checkpoint; --source model is impossible")
         else:
             raise ParcoError(f"unknown source {name!r}; expected real, vq, model or none")
     return out
+
+
+def sampling_options(args) -> dict:
+    """``CheckpointGenerator`` keywords from the sampling flags (checked: a bad value is a one-line error)."""
+    if args.top_k is not None and args.top_k < 1:
+        raise ParcoError(f"--top-k must be >= 1, got {args.top_k}")
+    if not args.temperature > 0:
+        raise ParcoError(f"--temperature must be > 0, got {args.temperature}")
+    if args.rerank < 1:
+        raise ParcoError(f"--rerank must be >= 1 (1 = no reranking), got {args.rerank}")
+    return {"greedy": bool(args.greedy), "top_k": args.top_k, "temperature": float(args.temperature),
+            "stop": args.stop}
 
 
 def main(args) -> int:
@@ -149,6 +172,7 @@ def _main(args) -> int:
     from parco.eval import protocol as P
 
     log = _log(args)
+    sampling_options(args)  # a bad sampling flag fails before anything loads
     results: dict = {"schema": "EvalResults/1", "dataset": str(args.dataset), "split": args.split}
     if args.train_evaluator or args.train_classifier:
         results["training"] = _train(args, log)
@@ -162,7 +186,7 @@ def _main(args) -> int:
     wanted = {"real", "vq", "model"} if args.source == "auto" else set(args.source.split(","))
     needs_model = bool(wanted & {"vq", "model"}) or args.part_accuracy or args.left_right
     bundle = load_bundle(args.checkpoint) if needs_model else None
-    results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator}
+    results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator, "sampling": sampling_options(args)}
     sources = _sources(args, bundle) if args.source != "none" else []
     if sources:
         evaluator = load_evaluator(args.evaluator, args)
@@ -196,13 +220,15 @@ def _main(args) -> int:
 def _part_control(args, bundle, log) -> dict:
     from parco.eval import part_control as PC
     from parco.eval.part_classifier import PartClassifier
-    from parco.eval.sources import CheckpointGenerator, VQReconSource
+    from parco.eval.sources import CheckpointGenerator, RerankedGenerator, VQReconSource
 
     clf = PartClassifier.load(args.classifier)
-    gen = CheckpointGenerator(bundle)
+    gen = CheckpointGenerator(bundle, **sampling_options(args))
+    if args.rerank > 1:  # the product pipeline's pick, reported apart from the model's own numbers
+        gen = RerankedGenerator(gen, args.rerank)
     vq = VQReconSource(bundle).reconstruct
     test = PC.load_labelled_clips(args.dataset, args.split, args.dataset_kind)
-    out: dict = {}
+    out: dict = {"part_control_sampling": sampling_options(args) | {"rerank": args.rerank}}
     if args.part_accuracy:
         held = [c for c in test if c.heldout] or test
         # vq_heldout: the same prompts' real motions through the VQ-VAE (the ceiling of any model on it)

@@ -113,6 +113,14 @@ class CorpusEvaluator:
         x = torch.as_tensor(np.asarray(motions, np.float32))
         return self.net.motion(x, torch.as_tensor(np.asarray(lengths))).numpy().astype(np.float64)
 
+    def text_match(self, text: str, motions: Sequence[np.ndarray]) -> np.ndarray:
+        """Cosine similarity (the embeddings are unit vectors) of ``text`` with each raw (T_i, D) motion:
+        how well the evaluator thinks each motion shows the text (used to rank a prompt's candidates)."""
+        if not motions:
+            return np.zeros(0)
+        padded, lengths = pad_batch(motions, self.mean, self.std)
+        return self.embed_motions(padded, lengths) @ self.embed_texts([Caption(text, ())])[0]
+
     # --- persistence ---------------------------------------------------------------------------
     def save(self, path: str | Path, extra: dict | None = None) -> None:
         save_weights(path, self.net, self.mean, self.std,
@@ -127,6 +135,18 @@ class CorpusEvaluator:
         net = CorpusEvaluatorNet(CorpusEvaluatorConfig(**json.loads(meta["config"])))
         net.load_state_dict(tensors, strict=True)
         return cls(net, json.loads(meta["vocab"]), mean, std, meta.get("name", "corpus"))
+
+
+_SHIPPED: list = []
+
+
+def shipped_evaluator() -> CorpusEvaluator:
+    """The corpus evaluator shipped in ``parco/eval/assets`` (loaded once per process)."""
+    if not _SHIPPED:
+        from parco.eval.cli import DEFAULT_EVALUATOR
+
+        _SHIPPED.append(CorpusEvaluator.load(DEFAULT_EVALUATOR))
+    return _SHIPPED[0]
 
 
 def build_vocab(items: Sequence[TestItem], min_count: int = 1) -> list[str]:

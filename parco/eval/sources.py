@@ -76,7 +76,7 @@ class CheckpointGenerator(_BundleMixin):
     """Text → raw features with a checkpoint's text encoder, transformer and VQ decoder."""
 
     def __init__(self, bundle, *, greedy: bool = False, top_k: int | None = None, temperature: float = 1.0,
-                 batch: int = 32, encoder=None):
+                 batch: int = 32, encoder=None, stop: str = "any"):
         super().__init__(bundle)
         if bundle.transformer is None:
             raise ParcoError("checkpoint has no transformer; it can only be evaluated as VQ reconstructions "
@@ -87,6 +87,7 @@ class CheckpointGenerator(_BundleMixin):
         # encoder: any object with encode(texts) -> (B, cond_dim); default: the checkpoint's own
         self.encoder = encoder or build_text_encoder(bundle.text_encoder or {"kind": "minilm"})
         self.greedy, self.top_k, self.temperature, self.batch = greedy, top_k, temperature, batch
+        self.stop = stop  # sampler stop rule: "any" (official) or "mean" (opt-in, parco.sampling.sample)
 
     @torch.no_grad()
     def generate(self, texts: Sequence[str], rng: np.random.Generator) -> list[np.ndarray]:
@@ -98,8 +99,49 @@ class CheckpointGenerator(_BundleMixin):
             cond = torch.as_tensor(self.encoder.encode(chunk), dtype=torch.float32)
             gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
             res = sample(self.trans, cond, greedy=self.greedy, top_k=self.top_k, temperature=self.temperature,
-                         generator=gen)
+                         generator=gen, stop=self.stop)
             out += [self._decode(res.decode_ids(b)) for b in range(len(chunk))]
+        return out
+
+
+class RerankedGenerator:
+    """The product pipeline's pick: ``n`` candidates per text from one batched sampling call (the base
+    generator's settings), each decoded to joints, and the one ``parco.pipeline.select_candidate`` keeps
+    with the text match of the shipped corpus evaluator (balance gate: the foot cleanup's support
+    distance).  Returns the kept candidate's raw features (the cleanup leaves features as they are).
+    Its outputs are chosen by the corpus evaluator, so R-precision, FID etc. with that evaluator are
+    biased for them; the part classifier (the judge of part control) never takes part in the choice."""
+
+    def __init__(self, base: CheckpointGenerator, n: int, robot="default"):
+        if n < 1:
+            raise ParcoError(f"candidates per prompt must be >= 1, got {n}")
+        self.base, self.n, self.robot = base, int(n), robot
+        self.picks: list[int] = []
+
+    @torch.no_grad()
+    def generate(self, texts: Sequence[str], rng: np.random.Generator) -> list[np.ndarray]:
+        from parco.features import decode
+        from parco.motion import HumanMotion
+        from parco.pipeline import select_candidate
+        from parco.sampling import sample
+
+        b, fps = self.base, (20.0 if self.base.dataset == "humanml3d" else 12.5)
+        skeleton = "smpl22" if b.dataset == "humanml3d" else "mmm21"
+        per = max(1, b.batch // self.n) if self.n <= b.batch else 1
+        out: list[np.ndarray] = []
+        for s in range(0, len(texts), per):
+            chunk = list(texts[s:s + per])
+            cond = torch.as_tensor(b.encoder.encode(chunk), dtype=torch.float32).repeat_interleave(self.n, 0)
+            gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
+            res = sample(b.trans, cond, greedy=b.greedy, top_k=b.top_k, temperature=b.temperature, generator=gen,
+                         stop=b.stop)
+            for t, text in enumerate(chunk):
+                feats = [b._decode(res.decode_ids(t * self.n + k)) for k in range(self.n)]
+                motions = [HumanMotion(joints=decode(f, b.dataset), fps=fps, skeleton=skeleton, text=text, features=f)
+                           for f in feats]
+                i = select_candidate(motions, self.robot, text=text)[0]
+                self.picks.append(i)
+                out.append(feats[i])
         return out
 
 

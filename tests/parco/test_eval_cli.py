@@ -94,3 +94,22 @@ def test_bad_evaluator_spec_is_one_line_error(world, capsys):
     rc = parco_main(["eval", "--checkpoint", str(ckpt), "--dataset", str(root), "--evaluator", "bogus",
                      "--source", "real", "-q"])
     assert rc == 2 and "unknown evaluator 'bogus'" in capsys.readouterr().err
+
+
+def test_sampling_flags_are_recorded_and_checked(world, capsys):
+    tmp, root, ckpt = world
+    out = tmp / "sampling.json"
+    ev = tmp / "ev.safetensors"
+    if not ev.is_file():
+        assert parco_main(["eval", "--dataset", str(root), "--train-evaluator", str(ev), "--steps", "2", "-q"]) == 0
+    rc = parco_main(["eval", "--checkpoint", str(ckpt), "--dataset", str(root), "--evaluator", f"corpus:{ev}",
+                     "--source", "real", "--replications", "1", "--temperature", "0.7", "--top-k", "5",
+                     "--stop", "mean", "--threads", "1", "-o", str(out), "-q"])
+    assert rc == 0
+    assert json.loads(out.read_text())["sampling"] == {"greedy": False, "top_k": 5, "temperature": 0.7, "stop": "mean"}
+    capsys.readouterr()
+    for flags, needle in ((["--top-k", "0"], "--top-k"), (["--temperature", "0"], "--temperature"),
+                          (["--rerank", "0"], "--rerank")):
+        rc = parco_main(["eval", "--checkpoint", str(ckpt), "--dataset", str(root), "--source", "real", "-q"] + flags)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and needle in err[0]
