@@ -37,6 +37,8 @@ def _since_process_start() -> float | None:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
+    from parco.model_zoo import add_sampling_arguments
+
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("text", help="motion description, e.g. \"a person waves with the right hand\"")
     p.add_argument("-o", "--out", required=True, help="output HumanMotion .npz")
@@ -45,12 +47,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, metavar="DIR", help="checkpoint directory (default: embedded)")
     p.add_argument("--clip-dir", default=None, help="local CLIP ViT-B/32 directory for CLIP checkpoints")
     p.add_argument("--text-feature", default=None, metavar="FEAT.npy", help="precomputed condition (dim,)")
-    p.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
-    p.add_argument("--top-k", type=int, default=None)
-    p.add_argument("--temperature", type=float, default=1.0)
-    p.add_argument("--stop", default="any", choices=["any", "mean"],
-                   help="stop rule: any (official: a sample ends when any part draws End) or mean (one End draw "
-                        "per step from the part-averaged End probability; parco.sampling.sample)")
+    add_sampling_arguments(p)
     p.add_argument("--candidates", type=int, default=1, metavar="N",
                    help="sample N motions in one batch and keep the one the shipped corpus evaluator matches best "
                         "with the text (clips under 1 s last; parco.pipeline.candidate_match). Default 1")
@@ -98,7 +95,7 @@ def _best_candidate(model, text: str, args):
 
 
 def main(args: argparse.Namespace) -> int:
-    from parco.model_zoo import clean_prompt, length_tokens
+    from parco.model_zoo import check_sampling_arguments, clean_prompt, length_tokens
 
     started = _since_process_start()
     t0 = time.perf_counter()
@@ -111,10 +108,7 @@ def main(args: argparse.Namespace) -> int:
         if warning:
             print(f"parco generate: warning: {warning}", file=sys.stderr)
     length_tokens(args.length, 20.0, 4, 50)  # range check before the (slower) model load
-    if args.top_k is not None and args.top_k < 1:
-        raise ParcoError(f"--top-k must be >= 1, got {args.top_k}")
-    if not args.temperature > 0:
-        raise ParcoError(f"--temperature must be > 0, got {args.temperature}")
+    check_sampling_arguments(args)
     if args.candidates < 1:
         raise ParcoError(f"--candidates must be >= 1 (1 = a single sample), got {args.candidates}")
     if args.candidates > 1 and (args.greedy or args.text_feature or args.save_tokens):

@@ -81,6 +81,24 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
     return int(min(max(round(length_s * fps / rate), 1), max_tokens))
 
 
+def add_sampling_arguments(parser) -> None:
+    """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group)."""
+    parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
+    parser.add_argument("--top-k", type=int, default=None, help="categorical sampling from the k best ids only")
+    parser.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
+    parser.add_argument("--stop", default="any", choices=["any", "mean"],
+                        help="stop rule: any (official: a sample ends when any part draws End) or mean (one End "
+                             "draw per step from the part-averaged End probability; parco.sampling.sample)")
+
+
+def check_sampling_arguments(args) -> None:
+    """One-line ``PromptError`` for a bad ``--top-k`` or ``--temperature``."""
+    if args.top_k is not None and args.top_k < 1:
+        raise PromptError(f"--top-k must be >= 1, got {args.top_k}")
+    if not args.temperature > 0:
+        raise PromptError(f"--temperature must be > 0, got {args.temperature}")
+
+
 @dataclass
 class Generation:
     """Everything one ``generate`` call produced (``TextToMotion.generate_full``)."""

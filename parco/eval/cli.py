@@ -32,6 +32,8 @@ DEFAULT_CLASSIFIER = ASSETS / "part_classifier.safetensors"
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
+    from parco.model_zoo import add_sampling_arguments
+
     p = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint with the T2M protocol "
                                 "(R-precision, FID, MM-Dist, Diversity, MModality) and part-control tests.")
     p.add_argument("--checkpoint", default="default", help="checkpoint directory or 'default' (embedded model)")
@@ -53,12 +55,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER), help="part classifier (.safetensors)")
     g = p.add_argument_group("sampling of the generated motions (default: the official protocol, categorical, "
                              "temperature 1, no top-k, a sample stops when any part draws End)")
-    g.add_argument("--temperature", type=float, default=1.0)
-    g.add_argument("--top-k", type=int, default=None)
-    g.add_argument("--greedy", action="store_true", help="argmax decoding")
-    g.add_argument("--stop", default="any", choices=["any", "mean"],
-                   help="stop rule: any (official) or mean (one End draw per step from the part-averaged End "
-                        "probability; parco.sampling.sample)")
+    add_sampling_arguments(g)
     g.add_argument("--rerank", type=int, default=1, metavar="N",
                    help="part control only: N candidates per prompt, the one the product pipeline keeps "
                         "(parco.pipeline.select_candidate with the corpus evaluator's text match)")
@@ -150,10 +147,9 @@ def _sources(args, bundle):
 
 def sampling_options(args) -> dict:
     """``CheckpointGenerator`` keywords from the sampling flags (checked: a bad value is a one-line error)."""
-    if args.top_k is not None and args.top_k < 1:
-        raise ParcoError(f"--top-k must be >= 1, got {args.top_k}")
-    if not args.temperature > 0:
-        raise ParcoError(f"--temperature must be > 0, got {args.temperature}")
+    from parco.model_zoo import check_sampling_arguments
+
+    check_sampling_arguments(args)
     if args.rerank < 1:
         raise ParcoError(f"--rerank must be >= 1 (1 = no reranking), got {args.rerank}")
     return {"greedy": bool(args.greedy), "top_k": args.top_k, "temperature": float(args.temperature),

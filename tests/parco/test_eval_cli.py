@@ -40,6 +40,11 @@ def world(tmp_path_factory):
     return tmp, root, ckpt
 
 
+class HashEncoder:  # deterministic stand-in for MiniLM: 8 values from the text's bytes
+    def encode(self, texts):
+        return torch.tensor([[((sum(t.encode()) * (k + 1)) % 17) / 17.0 for k in range(8)] for t in texts])
+
+
 def test_train_then_evaluate_real_and_vq(world, capsys):
     tmp, root, ckpt = world
     ev, clf = tmp / "ev.safetensors", tmp / "clf.safetensors"
@@ -73,11 +78,6 @@ def _model_source(world):
     from parco.eval.testset import load_test_items
 
     tmp, root, ckpt = world
-
-    class HashEncoder:  # deterministic stand-in for MiniLM: 8 values from the text's bytes
-        def encode(self, texts):
-            return torch.tensor([[((sum(t.encode()) * (k + 1)) % 17) / 17.0 for k in range(8)] for t in texts])
-
     gen = CheckpointGenerator(load_bundle(ckpt), encoder=HashEncoder(), batch=8)
     rng = np.random.default_rng(0)
     motions = gen.generate(["a person waves the left arm"] * 3, rng)
@@ -113,3 +113,51 @@ def test_sampling_flags_are_recorded_and_checked(world, capsys):
         rc = parco_main(["eval", "--checkpoint", str(ckpt), "--dataset", str(root), "--source", "real", "-q"] + flags)
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and needle in err[0]
+
+
+def test_text_match_is_the_cosine_of_the_shipped_evaluators_embeddings(world):
+    from parco.eval.corpus_evaluator import shipped_evaluator
+    from parco.pipeline import candidate_match
+    from parco.eval.protocol import pad_batch
+    from parco.eval.testset import Caption, load_test_items
+    from parco.motion import HumanMotion
+
+    _, root, _ = world
+    motions = [it.motion for it in load_test_items(root, "test")[:3]]
+    ev = shipped_evaluator()
+    got = ev.text_match("a person waves the left arm", motions)
+    t = ev.embed_texts([Caption("a person waves the left arm", ())])[0]
+    want = ev.embed_motions(*pad_batch(motions, ev.mean, ev.std)) @ t
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    assert got.shape == (3,) and np.all(np.abs(got) <= 1 + 1e-9)
+    hm = [HumanMotion(joints=np.zeros((len(m), 22, 3), np.float32), fps=20.0, skeleton="smpl22", features=m)
+          for m in motions]
+    assert candidate_match("a person waves the left arm", hm) == [round(float(x), 4) for x in got]
+    kit = [HumanMotion(joints=np.zeros((8, 22, 3), np.float32), fps=20.0, skeleton="smpl22",
+                       features=np.zeros((8, 251), np.float32))]
+    assert candidate_match("a person walks", kit) is None       # features the evaluator cannot read: no text key
+
+
+def test_reranked_generator_keeps_the_pick_of_select_candidate(world):
+    from parco.eval.sources import CheckpointGenerator, RerankedGenerator, load_bundle
+    from parco.features import decode
+    from parco.motion import HumanMotion
+    from parco.pipeline import select_candidate
+    from parco.sampling import sample
+
+    _, root, ckpt = world
+    base = CheckpointGenerator(load_bundle(ckpt), encoder=HashEncoder(), batch=8)
+    rr = RerankedGenerator(base, 3)
+    texts = ["a person waves the left arm", "a person kicks with the right leg"]
+    out = rr.generate(texts, np.random.default_rng(0))
+    assert len(out) == 2 and len(rr.picks) == 2 and all(0 <= i < 3 for i in rr.picks)
+    # the same draw by hand: one batch of 2 x 3 candidates, candidate k of text t at row 3t + k
+    gen = torch.Generator().manual_seed(int(np.random.default_rng(0).integers(2 ** 31)))
+    res = sample(base.trans, HashEncoder().encode(texts).repeat_interleave(3, 0), greedy=False, generator=gen)
+    for t, text in enumerate(texts):
+        feats = [base._decode(res.decode_ids(3 * t + k)) for k in range(3)]
+        motions = [HumanMotion(joints=decode(f, "humanml3d"), fps=20.0, skeleton="smpl22", features=f) for f in feats]
+        i = select_candidate(motions, text=text)[0]
+        assert i == rr.picks[t] and np.array_equal(out[t], feats[i])
+    with pytest.raises(Exception, match="candidates"):
+        RerankedGenerator(base, 0)

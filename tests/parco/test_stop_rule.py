@@ -4,23 +4,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from parco.config import TransformerConfig
 from parco.sampling import _choose_mean_stop, sample
-from parco.transformer import ParCoTransformer
+from test_model_sampling import COND, model  # noqa: F401  (the sharp-logit tiny model fixture)
 
-COND = 8
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    m = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()
-    with torch.no_grad():
-        for p in m.parameters():
-            if p.ndim >= 2:
-                p.normal_(0.0, 0.3)  # sharp logits: End appears at varied steps
-    return m
 
 
 def _logits(end_logit: list[list[float]], codes: int = 5) -> torch.Tensor:
