@@ -3,9 +3,11 @@
 Options: ``--seed N`` (categorical sampling is reproducible per seed), ``--length S``
 (seconds, 1-10; the End token is suppressed until then and the sample stops there),
 ``--checkpoint DIR`` (default: the embedded model), ``--text-feature FEAT.npy`` (a
-precomputed condition vector used instead of the text encoder), ``--greedy``,
-``--save-tokens TOKENS.npz`` (the sampled ids per part, official part order, schema
-``ParcoSampleTokens/1``: one (L,) int64 array per part name, ``parts``, ``length``).
+precomputed condition vector used instead of the text encoder), ``--greedy``, ``--top-k K``,
+``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``),
+``--candidates N`` (N samples in one batch, the best text match of the shipped corpus evaluator
+is kept; clips under 1 s last), ``--save-tokens TOKENS.npz`` (the sampled ids per part, official
+part order, schema ``ParcoSampleTokens/1``: one (L,) int64 array per part name, ``parts``, ``length``).
 
 Prompts: empty or whitespace-only text and non-UTF-8 bytes are refused with a one-line
 error; prompts over 1000 characters are cut at a word boundary with a warning; other
@@ -37,7 +39,7 @@ def _since_process_start() -> float | None:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    from parco.model_zoo import add_sampling_arguments
+    from parco.model_zoo import PRODUCT_STOP, add_sampling_arguments
 
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("text", help="motion description, e.g. \"a person waves with the right hand\"")
@@ -47,7 +49,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, metavar="DIR", help="checkpoint directory (default: embedded)")
     p.add_argument("--clip-dir", default=None, help="local CLIP ViT-B/32 directory for CLIP checkpoints")
     p.add_argument("--text-feature", default=None, metavar="FEAT.npy", help="precomputed condition (dim,)")
-    add_sampling_arguments(p)
+    add_sampling_arguments(p, stop=PRODUCT_STOP)
     p.add_argument("--candidates", type=int, default=1, metavar="N",
                    help="sample N motions in one batch and keep the one the shipped corpus evaluator matches best "
                         "with the text (clips under 1 s last; parco.pipeline.candidate_match). Default 1")

@@ -30,6 +30,9 @@ DEFAULT_DIR = Path(__file__).resolve().parent / "assets" / "default"
 MAX_PROMPT_CHARS = 1000  # longer prompts are cut at a word boundary (with a warning)
 MIN_LENGTH_S, MAX_LENGTH_S = 1.0, 10.0
 FPS = {"humanml3d": 20.0, "kit": 12.5}
+# the product's stop rule (``parco generate``, ``parco run``, ``TextToMotion``); ``parco eval`` keeps the official
+# "any" (docs/results.md, "Session 3")
+PRODUCT_STOP = "any"
 
 
 class PromptError(ParcoError):
@@ -81,14 +84,15 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
     return int(min(max(round(length_s * fps / rate), 1), max_tokens))
 
 
-def add_sampling_arguments(parser) -> None:
+def add_sampling_arguments(parser, stop: str = "any") -> None:
     """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group)."""
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
     parser.add_argument("--top-k", type=int, default=None, help="categorical sampling from the k best ids only")
     parser.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
-    parser.add_argument("--stop", default="any", choices=["any", "mean"],
+    parser.add_argument("--stop", default=stop, choices=["any", "mean"],
                         help="stop rule: any (official: a sample ends when any part draws End) or mean (one End "
-                             "draw per step from the part-averaged End probability; parco.sampling.sample)")
+                             f"draw per step from the part-averaged End probability; parco.sampling.sample). "
+                             f"Default {stop}")
 
 
 def check_sampling_arguments(args) -> None:
@@ -142,12 +146,13 @@ class TextToMotion:
             raise ParcoError(f"text encoder gives {cond.shape[1]} values, the transformer expects {self.cond_dim}")
         return cond
 
-    def generate(self, text: str, *, seed: int | None = None, length_s: float | None = None) -> object:
+    def generate(self, text: str, *, seed: int | None = None, length_s: float | None = None,
+                 stop: str = PRODUCT_STOP) -> object:
         """Prompt -> ``HumanMotion`` (categorical sampling, reproducible for a given seed)."""
-        return self.generate_full(text, seed=seed, length_s=length_s).motion
+        return self.generate_full(text, seed=seed, length_s=length_s, stop=stop).motion
 
     def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, greedy: bool = False,
-                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = "any") -> Generation:
+                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP) -> Generation:
         import torch
 
         from parco.sampling import sample
@@ -183,7 +188,7 @@ class TextToMotion:
         return Generation(motion, tokens, seed if not greedy else None, timings)
 
     def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
-                       top_k: int | None = None, temperature: float = 1.0, stop: str = "any") -> list:
+                       top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP) -> list:
         """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
         reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream).
         ``top_k``, ``temperature``, ``stop``: as for ``parco.sampling.sample``."""

@@ -91,19 +91,21 @@ def generate(text: str, *, seed: int | None = None, length_s: float | None = Non
              candidates: int = 1):
     """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
     (``cleanup``) unless ``clean_feet=False``.  ``candidates > 1`` samples that many in one batch
-    and returns the one ``select_candidate`` ranks first (cleaned; needs ``clean_feet``)."""
+    and returns the one ``select_candidate(..., text=text)`` ranks first (cleaned; needs ``clean_feet``)."""
     if candidates > 1:
         if not clean_feet:
             raise BridgeError("candidates > 1 ranks cleaned motions; it needs clean_feet=True")
         return select_candidate(generate_candidates(text, candidates, seed=seed, length_s=length_s,
-                                                    checkpoint=checkpoint), robot)[1]
+                                                    checkpoint=checkpoint), robot, text=text)[1]
     motion = load_model(checkpoint).generate(text, seed=seed, length_s=length_s)
     return cleanup(motion, robot)[0] if clean_feet else motion
 
 
 MIN_CANDIDATE_S = 1.0       # a candidate shorter than this (the CLI's shortest --length) is ranked last
 # ``run``'s sample count with the foot cleanup on: one batch of 4 costs ~40 ms more than one sample
-# and raised the seeds 0-9 pass rate of four prompt/length settings from 29/40 to 35/40 (docs/results.md)
+# and raised the seeds 0-9 pass rate of four prompt/length settings from 29/40 to 35/40 (docs/results.md);
+# ranked by text match behind the balance gate (``select_candidate(text=)``): held-out part accuracy 0.616 vs
+# 0.596 for the balance-only pick, left-right 0.38 vs 0.31, the same balance-check passes (docs/results.md, session 3)
 RUN_CANDIDATES = 4
 
 
@@ -219,8 +221,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
     feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``.
     ``candidates > 1``: the generate stage samples that many in one batch and the cleanup stage
-    keeps the one ``select_candidate`` ranks first (its raw form is ``motion_raw.npz``); default
-    ``RUN_CANDIDATES`` with the cleanup, 1 without."""
+    keeps the one ``select_candidate`` ranks first with the text match (its raw form is
+    ``motion_raw.npz``); default ``RUN_CANDIDATES`` with the cleanup, 1 without."""
     if candidates is None:
         candidates = RUN_CANDIDATES if clean_feet else 1
     if not (isinstance(candidates, int) and candidates >= 1):
@@ -263,12 +265,14 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     def do_cleanup():
         pick = ""
         if candidates > 1:
-            i, cleaned, rep, scores = select_candidate(motion, robot_spec)
+            match = candidate_match(text, motion)
+            i, cleaned, rep, scores = select_candidate(motion, robot_spec, match=match)
             motion[i].save(out / "motion_raw.npz")
             result.files["motion_raw"] = out / "motion_raw.npz"
             pick = (f"candidate {i} of {candidates}, {cleaned.n_frames} frames ({cleaned.duration_s:.1f} s) "
-                    "(support distance " + " / ".join(f"{x:.3f}" for x in scores) + " m); ")
-            result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": scores}
+                    "(support distance " + " / ".join(f"{x:.3f}" for x in scores) + " m"
+                    + (", text match " + " / ".join(f"{x:.3f}" for x in match) if match else "") + "); ")
+            result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": scores, "candidate_match": match}
         else:
             cleaned, rep = cleanup(motion, robot_spec)
             result.cleanup = rep.to_dict()
@@ -358,9 +362,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--no-foot-cleanup", action="store_true",
                    help="retarget the model's raw motion (default: stance feet are planted first, parco.cleanup)")
     p.add_argument("--candidates", type=int, default=None, metavar="N",
-                   help=f"sample N motions in one batch and keep the one whose pelvis stays closest to the planted "
-                        f"feet (static balance; parco.pipeline.select_candidate). Default {RUN_CANDIDATES} "
-                        f"(1 with --no-foot-cleanup)")
+                   help=f"sample N motions in one batch and keep the best match of the text (corpus evaluator) "
+                        f"among those whose pelvis stays within {BALANCE_SLACK_M * 100:.0f} cm of the most balanced "
+                        f"one's distance from the planted feet (parco.pipeline.select_candidate). Default "
+                        f"{RUN_CANDIDATES} (1 with --no-foot-cleanup)")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
     p.add_argument("--force", action="store_true", help="stream even if the balance check fails (dangerous on hardware)")

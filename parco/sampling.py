@@ -527,7 +527,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     to ``draft_tokens`` tokens, one ``precision`` pass over all of them verifies (see the module
     doc); the tokens are those of plain greedy sampling in ``precision``.
     ``stop``: ``"any"`` (official, default) or ``"mean"`` (opt-in, one End decision per step from the
-    part-averaged End probability; see :func:`_choose_mean_stop`; not with ``draft``).
+    part-averaged End probability; see :func:`_choose_mean_stop`; not with ``draft``). Before ``min_tokens``
+    both rules draw the same numbers, so a fixed length (``min_tokens == max_tokens``) gives the same tokens.
     """
     cfg = model.cfg
     if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
@@ -568,8 +569,8 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             kept[active, :, k] = logits
         if k < min_tokens:
             logits[..., cfg.end_id] = float("-inf")
-        tok = _choose(logits, greedy, top_k, temperature, generator) if stop == "any" else \
-            _choose_mean_stop(logits, greedy, top_k, temperature, generator, cfg.end_id)
+        tok = _choose(logits, greedy, top_k, temperature, generator) if stop == "any" or k < min_tokens else \
+            _choose_mean_stop(logits, greedy, top_k, temperature, generator, cfg.end_id)  # same while End is masked
         ended = (tok == cfg.end_id).any(dim=1)
         lengths[active[ended]] = k
         live = ~ended

@@ -57,6 +57,8 @@ def test_mean_rule_respects_top_k_and_min_tokens(model):
                  generator=torch.Generator().manual_seed(1))
     assert res.tokens.shape == (4, 6, 9) and torch.all(res.lengths == 9)
     assert not torch.any(res.tokens >= model.cfg.end_id)
+    same = sample(model, cond, greedy=False, max_tokens=9, min_tokens=9, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(res.tokens, same.tokens)              # End masked throughout: the official rule's draws
 
 
 def test_default_stop_is_the_official_rule_and_mean_is_reproducible(model):
