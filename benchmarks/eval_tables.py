@@ -23,13 +23,17 @@ def metric_table(results: list[dict]) -> str:
     lines = ["| Method | " + " | ".join(c for _, c in COLS) + " | reps |", "|---" * (len(COLS) + 2) + "|"]
     gt_done = False
     for res in results:
+        smp = res.get("sampling") or {}
+        note = "" if not smp or smp == {"greedy": False, "top_k": None, "temperature": 1.0, "stop": "any"} else \
+            " (sampling: " + ", ".join(f"{k} {v}" for k, v in smp.items()) + ")"
         for name, row in res.get("rows", {}).items():
             if not gt_done:
                 gt = row["ground_truth"]
                 lines.append("| Ground truth (loader pass) | " + " | ".join(cell(gt.get(k)) for k, _ in COLS)
                              + f" | {row['config']['replications']} |")
                 gt_done = True
-            lines.append(f"| {name} | " + " | ".join(cell(row["metrics"].get(k)) for k, _ in COLS)
+            label = name + (note if name not in ("Real motion", "VQ-VAE reconstruction") else "")
+            lines.append(f"| {label} | " + " | ".join(cell(row["metrics"].get(k)) for k, _ in COLS)
                          + f" | {row['config']['replications']} |")
     return "\n".join(lines)
 
@@ -37,6 +41,13 @@ def metric_table(results: list[dict]) -> str:
 def part_tables(results: list[dict]) -> str:
     out = []
     for res in results:
+        pc = res.get("part_control_sampling")
+        if pc and pc.get("rerank", 1) > 1:
+            out.append(f"Product pipeline ({pc['rerank']} candidates reranked by the corpus evaluator), "
+                       "not the model's own numbers:")
+        if pc and (pc.get("greedy") or pc.get("top_k") or pc.get("temperature") != 1.0 or pc.get("stop") != "any"):
+            out.append("Sampling: " + ", ".join(f"{k} {v}" for k, v in pc.items() if k != "rerank")
+                       + " (the official protocol: categorical, temperature 1, any-part End)")
         pa = res.get("part_accuracy")
         if pa:
             out += ["| Prompts | n | part acc. | active-part acc. | whole prompt | action recall |",
