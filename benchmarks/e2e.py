@@ -1,8 +1,10 @@
 """End-to-end timing of `parco run` (issue: whole run <= 10 s for a 5 s motion, plus real-time streaming).
 
 Runs the CLI in fresh interpreters (so model loading and imports are counted), once per seed,
-and prints one row per run (the stage it stopped at and why), then per-stage medians and the
-whole wall time.  ``--configs default,clean1,raw`` runs every seed in each configuration side by
+and prints one row per run (the stage it stopped at and why, the balance mode's gait plan and
+retime factor), then per-stage medians and the whole wall time.  A run whose dynamic-gait plan
+fails the check re-plans once with the static gait (``parco.pipeline.needs_static_fallback``);
+its retarget and check times are the sums of both tries.  ``--configs default,clean1,raw`` runs every seed in each configuration side by
 side (the default; the foot cleanup with a single sample; no foot cleanup).
 
     python benchmarks/e2e.py [--seeds 0-4] [--length 5 | --length model] [--text "..."]
@@ -36,14 +38,19 @@ def one_run(text: str, length: str, seed: int, out: Path, stream: str, extra: li
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    times: dict = {"failed": None, "frames": None}
+    times: dict = {"failed": None, "frames": None, "gait": None, "retime": None}
     if proc.returncode != 0:
         last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
         times["failed"] = last
     for line in proc.stdout.splitlines():
         m = re.match(r"\s+(\w+)\s+(?:FAILED after\s+)?([\d.]+) s", line)   # a failed stage's time counts too
-        if m and m.group(1) in STAGES:
-            times[m.group(1)] = float(m.group(2))
+        if m and m.group(1) in STAGES:      # a re-planned run has two retarget and check lines: summed
+            times[m.group(1)] = times.get(m.group(1), 0.0) + float(m.group(2))
+        if re.match(r"\s+retarget\s", line):
+            g = re.search(r"\(balance[^,)]*, (\w+) gait( \(fallback\))?\)", line)
+            r = re.search(r"retime x([\d.]+)", line)
+            times["gait"] = (g.group(1) + ("*" if g.group(2) else "")) if g else "none"
+            times["retime"] = float(r.group(1)) if r else None
         f = (re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)
              or re.match(r"\s+cleanup\s+[\d.]+ s\s+candidate \d+ of \d+, (\d+) frames", line))
         if f:
@@ -73,9 +80,11 @@ def report(label: str, runs: list[tuple[int, float, dict]], args) -> None:
     ok = [r for r in runs if not r[2]["failed"]]
     print(f"\n== {label}: {len(ok)}/{len(runs)} completed every stage "
           f"(text={args.text!r}, length={args.length}, stream={args.stream})")
-    print(f"{'seed':>4} {'frames':>6} {'wall s':>7}  outcome")
+    print(f"{'seed':>4} {'frames':>6} {'wall s':>7} {'gait':>9} {'retime':>6}  outcome   (gait*: static fallback "
+          f"after the dynamic plan failed the check)")
     for seed, wall, t in runs:
-        print(f"{seed:>4} {str(t['frames'] or '?'):>6} {wall:7.2f}  {_outcome(t)}")
+        rt = f"x{t['retime']:.2f}" if t["retime"] is not None else "?"
+        print(f"{seed:>4} {str(t['frames'] or '?'):>6} {wall:7.2f} {str(t['gait']):>9} {rt:>6}  {_outcome(t)}")
     print(f"{'stage':<10} {'median s':>9} {'min s':>7} {'max s':>7} {'runs':>5}")
     for s in STAGES:
         v = [t[s] for _, _, t in runs if s in t]

@@ -13,7 +13,13 @@
    ``check_trajectory`` with default settings: fraction that pass. Targets (issue #6): every
    standing clip and ≥ 80 % of walking/turning clips pass with the balance-aware mode.  The
    balance mode may slow a stepping clip down (``summary["retime_factor"]``); the table shows the
-   mean slow-down and the retarget wall time per 100 input frames.
+   slow-down (median/max) and the retarget wall time per 100 input frames.
+   Modes (``--modes``): ``plain`` (no balance), ``static`` (balance mode with the static gait
+   only, the session-2 balance mode), ``balance`` (what ``parco run`` does: the dynamic gait, and
+   the static gait once more where the dynamic plan fails the check,
+   ``parco.pipeline.needs_static_fallback``; the "dynamic" column counts the clips the dynamic
+   plan alone passes).  ``--robustness``: the checks also run the perturbed reruns (friction ±30 %,
+   servo gain ±20 %, +20 ms delay) and the table adds their pass rate.
 """
 from __future__ import annotations
 
@@ -148,10 +154,17 @@ def corpus_clips(per: int, corpus: Path | None, max_bases: int = 400):
             yield clip.name, b, clip.rendered.joints
 
 
-def bench_feasibility(per: int, corpus: Path | None, log, modes=("plain", "balance")) -> dict:
+MODES = {"plain": (False, "dynamic"), "static": (True, "static"), "balance": (True, "dynamic")}
+
+
+def bench_feasibility(per: int, corpus: Path | None, log, modes=("plain", "balance"), robustness: bool = False) -> dict:
+    from parco.pipeline import needs_static_fallback
     from retarget.api import retarget_motion
     from retarget.robots import default_robot
     from sim.api import check_trajectory
+    from sim.settings import CheckSettings
+
+    settings = CheckSettings(robustness=robustness)
 
     spec = default_robot()
     clips = list(corpus_clips(per, corpus))
@@ -159,27 +172,70 @@ def bench_feasibility(per: int, corpus: Path | None, log, modes=("plain", "balan
         clips.append(("humanml3d_012314", "real clip", np.load(REAL_CLIP)))
     table: dict[str, dict[str, list[bool]]] = {}
     for name, beh, joints in clips:
-        row = table.setdefault(beh, {"plain": [], "balance": []})
-        for mode, bal in (("plain", False), ("balance", True)):
+        row = table.setdefault(beh, {m: [] for m in MODES})
+        for mode in MODES:
             if mode not in modes:
                 continue
+            bal, gait = MODES[mode]
             t0 = time.perf_counter()
-            slow, t_rt = 1.0, float("nan")
+            slow, t_rt, plan, first, rate = 1.0, float("nan"), None, None, None
             try:
                 traj, summ = retarget_motion(np.asarray(joints, float), spec, balance=bal, keep_going=True, fps=20.0,
-                                             quality=False)
+                                             quality=False, gait=gait)
+                rep = check_trajectory(traj, spec, settings=settings)
+                first = rep.passed
+                if mode == "balance" and needs_static_fallback(summ, rep):
+                    traj, summ = retarget_motion(np.asarray(joints, float), spec, balance=True, keep_going=True,
+                                                 fps=20.0, quality=False, gait="static")
+                    rep = check_trajectory(traj, spec, settings=settings)
                 t_rt = time.perf_counter() - t0
                 slow = float(summ.get("retime_factor", 1.0))
-                rep = check_trajectory(traj, spec)
+                plan = summ.get("gait_plan")
                 ok, why = rep.passed, rep.reason
+                rate = rep.robustness["pass_rate"] if rep.robustness else None
             except Exception as exc:  # noqa: BLE001 - a benchmark row, not a crash
                 ok, why = False, f"{type(exc).__name__}: {exc}"
             row[mode].append(ok)
             row.setdefault(f"{mode}_retime", []).append(slow)
+            row.setdefault(f"{mode}_first", []).append(bool(first))
+            row.setdefault(f"{mode}_plans", []).append(plan)
+            if rate is not None:
+                row.setdefault(f"{mode}_robust", []).append(rate)
             row.setdefault(f"{mode}_s_per_100", []).append(t_rt / max(len(joints), 1) * 100)
-            log(f"  {name:>18} {beh:<10} {mode:<8} {'PASS' if ok else 'FAIL':<5} retarget {t_rt:5.2f} s "
-                f"({len(joints)} frames, slowed x{slow:.2f})  {'' if ok else why[:80]}")
+            log(f"  {name:>18} {beh:<10} {mode:<8} {'PASS' if ok else 'FAIL':<5} {str(plan):>7} gait, "
+                f"retarget+check {t_rt:5.2f} s ({len(joints)} frames, retime x{slow:.2f})"
+                f"{'' if rate is None else f', reruns {rate:.0%}'}  {'' if ok else why[:80]}")
     return table
+
+
+def print_table(table: dict, modes) -> None:
+    """One row per behaviour: pass counts, retime median/max and s/100 frames per mode, side by side."""
+    cols = [m for m in MODES if m in modes]
+    head = f"{'behaviour':<11} {'clips':>5}"
+    for m in cols:
+        head += f" | {m + ' pass':>12} {'retime med/max':>15}"
+        if m == "balance":
+            head += f" {'dynamic pass':>12} {'plans d/s':>9}"
+        head += f" {'reruns':>6} {'s/100 fr':>8}"
+    print(head)
+    for beh in [*BEHAVIOURS, "real clip"]:
+        if beh not in table:
+            continue
+        row = table[beh]
+        n = max(len(row[m]) for m in cols)
+        line = f"{beh:<11} {n:>5}"
+        for m in cols:
+            r = row.get(f"{m}_retime", [])
+            line += f" | {sum(row[m]):>9}/{n:<2}"
+            line += f" {'x%.2f/x%.2f' % (np.median(r), max(r)) if r else '—':>15}"
+            if m == "balance":
+                plans = row.get(f"{m}_plans", [])
+                line += f" {sum(row.get(f'{m}_first', [])):>9}/{n:<2}"
+                line += f" {plans.count('dynamic'):>4}/{plans.count('static'):<4}"
+            rb = row.get(f"{m}_robust")
+            line += f" {'%5.0f%%' % (100 * np.mean(rb)) if rb else '—':>6}"
+            line += f" {np.nanmean(row[f'{m}_s_per_100']):>8.2f}"
+        print(line)
 
 
 def main() -> None:
@@ -188,7 +244,10 @@ def main() -> None:
     ap.add_argument("--corpus", type=Path, default=None, help="a built corpus folder (default: generate in-process)")
     ap.add_argument("--skip-feasibility", action="store_true")
     ap.add_argument("--skip-render", action="store_true")
-    ap.add_argument("--modes", default="plain,balance", help="retarget modes to compare: plain, balance or both")
+    ap.add_argument("--modes", default="plain,balance",
+                    help="retarget modes to compare, side by side: plain, static (balance mode, static gait only), "
+                         "balance (dynamic gait, static fallback: what parco run does)")
+    ap.add_argument("--robustness", action="store_true", help="also run the perturbed reruns of every check")
     ap.add_argument("--skip-speed", action="store_true", help="no validation-speed rows")
     args = ap.parse_args()
     for integrator in () if args.skip_speed else ("implicitfast", "discrete"):
@@ -206,20 +265,12 @@ def main() -> None:
         return
     print("feasibility (retarget -> check_trajectory, default settings):")
     modes = tuple(args.modes.split(","))
-    table = bench_feasibility(args.per_behaviour, args.corpus, print, modes)
-    print(f"\n{'behaviour':<11} {'clips':>5} {'pass w/o balance':>17} {'pass with balance':>18} "
-          f"{'slow-down':>9} {'s/100 frames':>12}")
-    for beh in [*BEHAVIOURS, "real clip"]:
-        if beh in table:
-            row = table[beh]
-            n = max(len(row["plain"]), len(row["balance"]))
-            cells = [f"{sum(row[m]):>9}/{n} ({np.mean(row[m]):4.0%})" if row[m] else f"{'—':>17}"
-                     for m in ("plain", "balance")]
-            extra = ""
-            if row.get("balance_retime"):
-                extra = (f" {'x%.2f' % np.mean(row['balance_retime']):>9} "
-                         f"{np.nanmean(row['balance_s_per_100']):>12.2f}")
-            print(f"{beh:<11} {n:>5} {cells[0]} {cells[1]}{extra}")
+    unknown = [m for m in modes if m not in MODES]
+    if unknown:
+        ap.error(f"unknown mode(s) {', '.join(unknown)}; expected {', '.join(MODES)}")
+    table = bench_feasibility(args.per_behaviour, args.corpus, print, modes, robustness=args.robustness)
+    print()
+    print_table(table, modes)
 
 
 if __name__ == "__main__":

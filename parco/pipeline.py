@@ -6,8 +6,11 @@ stage and takes and returns the stage contracts::
 
     from parco import pipeline
     motion = pipeline.generate("a person waves with the right hand", seed=0)   # feet planted
-    traj, quality = pipeline.retarget(motion)
+    traj, quality = pipeline.retarget(motion)           # dynamic gait (a walk at the human's pace)
     report = pipeline.check(traj)
+    if pipeline.needs_static_fallback(quality, report):   # the dynamic walk falls: the slow static gait
+        traj, quality = pipeline.retarget(motion, gait="static")
+        report = pipeline.check(traj)
     summary = pipeline.stream(traj, report)            # virtual servo bus by default
 
 ``generate`` plants the stance feet of the generated motion by default
@@ -22,7 +25,7 @@ import argparse
 import re
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -148,11 +151,29 @@ def cleanup(motion, robot="default", *, cfg=None):
     return clean_foot_contacts(motion, cfg or cleanup_config(robot))
 
 
-def retarget(motion, robot="default", *, balance: bool = True, keep_going: bool = False):
-    """``HumanMotion`` → (``JointTrajectory``, quality summary dict) on ``robot``."""
+def retarget(motion, robot="default", *, balance: bool = True, keep_going: bool = False, gait: str = "dynamic"):
+    """``HumanMotion`` → (``JointTrajectory``, quality summary dict) on ``robot``.  ``gait``: the
+    balance mode's plan for a clip with steps, "dynamic" (human pace) or "static" (the slow
+    fallback); the summary's ``gait_plan`` says which one was used (None: no steps)."""
     from retarget.api import retarget_motion
 
-    return retarget_motion(motion, _robot(robot), balance=balance, keep_going=keep_going)
+    return retarget_motion(motion, _robot(robot), balance=balance, keep_going=keep_going, gait=gait)
+
+
+def needs_static_fallback(summary: dict, report) -> bool:
+    """True when ``report`` (the check of a trajectory whose retarget summary is ``summary``) failed
+    on a dynamic-gait plan: ``run`` then re-plans once with the static gait and checks again.
+    The one place of that rule (``benchmarks/sim.py`` uses it too)."""
+    return (not report.passed) and summary.get("gait_plan") == "dynamic"
+
+
+def plan_record(summary: dict, fallback_from: dict | None = None) -> dict:
+    """What ``run`` stores as ``BalanceReport.extra["retarget"]``: the gait plan, the retime factor
+    and, after a fallback, the dynamic attempt's verdict."""
+    out = {"gait_plan": summary.get("gait_plan"), "retime_factor": summary.get("retime_factor")}
+    if fallback_from is not None:
+        out["fallback_from"] = fallback_from
+    return out
 
 
 def check(traj, robot="default", *, settings=None):
@@ -244,23 +265,30 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         result.files["motion"] = path
         return cleaned, f"{pick}{rep.summary()} -> {path}", True
 
+    plan: dict = {"gait": "dynamic", "fallback_from": None}
+
     def do_retarget():
-        traj, quality = retarget(motion, robot_spec, balance=balance)
+        traj, quality = retarget(motion, robot_spec, balance=balance, gait=plan["gait"])
+        plan["summary"] = quality
         path = out / "traj.npz"
         traj.save(path)
         result.files["trajectory"] = path
         q = quality.get("quality", {})
         dev = quality.get("deviation", {})
         sup = quality.get("support", {})
-        parts = [f"{traj.n_frames} frames on {traj.robot} ({quality.get('mode', '?')})"]
+        gait = quality.get("gait_plan")
+        mode = quality.get("mode", "?") + (f", {gait} gait" if gait else "")
+        if gait and plan["fallback_from"]:
+            mode += " (fallback)"
+        parts = [f"{traj.n_frames} frames on {traj.robot} ({mode})"]
         pose = q.get("pose_error_mm", {}).get("median")
         if balance and isinstance(pose, (int, float)):     # the path is re-planned: the pose is what is judged
             parts.append(f"pose error median {pose:.1f} mm")
         elif isinstance(dev.get("keypoint_error_median_mm_after"), (int, float)):
             parts.append(f"keypoint error median {dev['keypoint_error_median_mm_after']:.1f} mm")
         retime = quality.get("retime_factor")
-        if isinstance(retime, (int, float)) and retime > 1.0:
-            parts.append(f"slowed x{retime:.2f} for balance")
+        if balance and isinstance(retime, (int, float)):
+            parts.append(f"retime x{retime:.2f}" + (" (slowed for balance)" if retime > 1.0 else ""))
         if isinstance(sup.get("zmp_margin_min_mm_after"), (int, float)):    # None on a clip without support
             parts.append(f"min ZMP margin {sup['zmp_margin_min_mm_after']:.0f} mm")
         path_dev = q.get("path_deviation_mm", {}).get("max")
@@ -273,6 +301,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
 
     def do_check():
         report = check(traj, robot_spec)
+        summ = plan.get("summary", {})
+        report = replace(report, extra={**report.extra, "retarget": plan_record(summ, plan["fallback_from"])})
         path = out / "report.json"
         report.save(path)
         result.files["report"] = path
@@ -287,6 +317,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         html = write_html(out, traj, report, video=video)
         result.files["html"] = Path(html)
         verdict = "PASS" if report.passed else f"FAIL ({report.reason})"
+        if needs_static_fallback(summ, report) and not force:
+            plan["fallback_from"] = {"gait": "dynamic", "passed": False, "reason": report.reason,
+                                     "retime_factor": summ.get("retime_factor")}
+            plan["gait"] = "static"
+            return report, f"balance {verdict} with the dynamic gait -> re-planning with the static gait", True
         return report, f"balance {verdict} -> {path}", bool(report.passed) or force
 
     def do_stream():
@@ -305,6 +340,9 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         motion = stage("cleanup", do_cleanup)
     traj = stage("retarget", do_retarget)
     report = stage("check", do_check)
+    if plan["gait"] == "static" and plan["fallback_from"] and not report.passed:   # once
+        traj = stage("retarget", do_retarget)
+        report = stage("check", do_check)
     if port:
         stage("stream", do_stream)
     say(f"  total     {result.total_s:6.2f} s")

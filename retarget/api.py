@@ -159,7 +159,8 @@ def _resample_result(res: dict[str, Any], times: np.ndarray) -> dict[str, Any]:
 
 def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bool = False,
                     keep_going: bool = False, smooth: bool = False, fps: float | None = None,
-                    quality: bool = True, retime: float | None = None) -> tuple[JointTrajectory, dict]:
+                    quality: bool = True, retime: float | None = None,
+                    gait: str = "dynamic") -> tuple[JointTrajectory, dict]:
     """Retarget a motion onto a robot.
 
     Args:
@@ -209,7 +210,8 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     if ground.any():
         tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None])
     if retime is None:
-        times = time_warp(tg.contact, fps_) if balance else np.arange(len(joints), dtype=float)
+        times = (time_warp(tg.contact, fps_, dynamic=gait == "dynamic") if balance
+                 else np.arange(len(joints), dtype=float))
     elif np.isfinite(retime) and retime >= 1.0:
         times = np.linspace(0.0, len(joints) - 1, int(round((len(joints) - 1) * retime)) + 1)
     else:
@@ -232,7 +234,12 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     if balance:
         from retarget.window import balance_pass
 
-        res = balance_pass(rob, tg, fps_, res, keep_going=keep_going, skip=bad)
+        if gait == "dynamic":
+            from retarget.gait import open_double_support
+
+            tg = dataclasses.replace(tg, contact=open_double_support(tg.contact, fps_))
+
+        res = balance_pass(rob, tg, fps_, res, keep_going=keep_going, skip=bad, gait_plan=gait)
         mode = "balance"
     if smooth:
         from retarget.window import solve_windows

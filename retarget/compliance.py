@@ -25,6 +25,10 @@ from retarget.robot_model import LoadedRobot
 
 MAX_OFFSET_RAD = 0.12
 SMOOTH_FRAMES = 5       # moving-average length of the offsets [frames]
+DYN_MAX_OFFSET_RAD = 0.2   # with the motion's own torques (``fps`` given, the dynamic gait): the damping
+DYN_SMOOTH_FRAMES = 3      # feed-forward of a fast swing leg needs more, and less smoothing (measured:
+                           # 0.12 rad / 5 frames fail 2 of 12 dynamic walks, 0.2 / 1 frame fails the
+                           # kinematic ZMP check of the commanded targets on one)
 GAIN = 1.0              # fraction of the predicted sag compensated
 SKIP_KEYS: tuple[str, ...] = ()   # joints (name substrings) left uncompensated
 
@@ -36,13 +40,22 @@ def _mj():
 
 
 def sag_offsets(rob: LoadedRobot, q: np.ndarray, base_pos: np.ndarray, base_quat: np.ndarray,
-                contact: np.ndarray, max_offset_rad: float = MAX_OFFSET_RAD) -> np.ndarray:
+                contact: np.ndarray, max_offset_rad: float | None = None,
+                load_point: np.ndarray | None = None, fps: float | None = None) -> np.ndarray:
     """(T, n) target offsets [rad] that cancel the static servo sag of the planned poses.
 
     ``q`` (T, n) planned joints, ``base_pos`` (T, 3), ``base_quat`` (T, 4) wxyz, ``contact`` (T, 2)
-    feet (left, right) carrying load.  Frames without contact get no offset.
+    feet (left, right) carrying load.  Frames without contact get no offset.  ``load_point``
+    (T, 2): the point whose place between the soles shares a double support's load (default: the
+    COM of the pose; a dynamic gait passes its planned ZMP).  With ``fps`` the torques are those
+    of the planned motion, not of a static pose: ``M(q) qdd + bias(q, qd) - passive(qd)`` with
+    ``qd``, ``qdd`` central differences of the poses (the feet take the base rows as before): in
+    a dynamic gait the stance ankle carries ``m g (ZMP - ankle)``, not ``m g (COM - ankle)``, and
+    the joint damping of the servo model lags a moving joint by ``damping qd / kp``.
     """
     mujoco = _mj()
+    if max_offset_rad is None:
+        max_offset_rad = MAX_OFFSET_RAD if fps is None else DYN_MAX_OFFSET_RAD
     m = rob.model
     d = mujoco.MjData(m)
     T, n = q.shape
@@ -56,21 +69,39 @@ def sag_offsets(rob: LoadedRobot, q: np.ndarray, base_pos: np.ndarray, base_quat
     soles = [m.site(rob.cfg.foot.left_sole).id, m.site(rob.cfg.foot.right_sole).id]
     out = np.zeros((T, n))
     jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    qpos = np.tile(m.qpos0, (T, 1))
+    qpos[:, 0:3], qpos[:, 3:7] = base_pos, base_quat
+    qpos[:, rob.joint_qpos.astype(int)] = q
+    qvel = np.zeros((T, m.nv))
+    qacc = np.zeros((T, m.nv))
+    if fps is not None and T >= 3:
+        v = np.zeros(m.nv)
+        for t in range(1, T - 1):
+            mujoco.mj_differentiatePos(m, v, 2.0 / fps, qpos[t - 1], qpos[t + 1])
+            qvel[t] = v
+        fwd = np.zeros((T, m.nv))               # one-sided differences for the acceleration
+        for t in range(T - 1):
+            mujoco.mj_differentiatePos(m, v, 1.0 / fps, qpos[t], qpos[t + 1])
+            fwd[t] = v
+        qacc[1:-1] = (fwd[1:-1] - fwd[:-2]) * fps
+    Ma = np.zeros(m.nv)
     for t in range(T):
         if not contact[t].any():
             continue
-        d.qpos[:] = m.qpos0
-        d.qpos[0:3], d.qpos[3:7] = base_pos[t], base_quat[t]
-        d.qpos[rob.joint_qpos.astype(int)] = q[t]
-        d.qvel[:] = 0
+        d.qpos[:] = qpos[t]
+        d.qvel[:] = qvel[t]
         mujoco.mj_forward(m, d)
-        bias = d.qfrc_bias.copy()                       # gravity only (zero velocity)
+        bias = d.qfrc_bias.copy()                       # gravity (+ Coriolis with fps)
+        if fps is not None:
+            mujoco.mj_mulM(m, d, Ma, qacc[t])
+            bias += Ma - d.qfrc_passive
         Js, share = [], []
         on = [s for s in range(2) if contact[t, s]]
         if len(on) == 2:     # double support: load shared by where the COM is between the soles
             p0, p1 = d.site_xpos[soles[0], :2], d.site_xpos[soles[1], :2]
             u = p1 - p0
-            a = float(np.clip((d.subtree_com[1, :2] - p0) @ u / max(u @ u, 1e-12), 0.0, 1.0))
+            lp = d.subtree_com[1, :2] if load_point is None else load_point[t]
+            a = float(np.clip((lp - p0) @ u / max(u @ u, 1e-12), 0.0, 1.0))
             shares = {0: 1.0 - a, 1: a}
         else:
             shares = {on[0]: 1.0}
@@ -91,7 +122,7 @@ def sag_offsets(rob: LoadedRobot, q: np.ndarray, base_pos: np.ndarray, base_quat
     for i, name in enumerate(rob.joint_names):
         if any(k in name for k in SKIP_KEYS):
             out[:, i] = 0.0
-    return smooth_offsets(out, SMOOTH_FRAMES)
+    return smooth_offsets(out, SMOOTH_FRAMES if fps is None else DYN_SMOOTH_FRAMES)
 
 
 def smooth_offsets(off: np.ndarray, frames: int) -> np.ndarray:

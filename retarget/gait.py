@@ -348,3 +348,82 @@ def bend_knees(rob: LoadedRobot, tg: Targets) -> Targets:
         h = np.sqrt(np.maximum(l1 ** 2 - a ** 2, 0.0))
         pos[:, kk] = H + a * u + h * fwd
     return dataclasses.replace(tg, pos=pos)
+
+
+# --- dynamic gait (the default of the balance mode; the static plan above is its fallback) ---------
+ZMP_ROLL_M = 0.01       # the ZMP reference rolls heel -> toe over a stance phase, +-this from the sole centre [m]
+ZMP_RAMP_S = 0.3        # the first / last weight shift of a walk: mid-stance -> stance foot over at most this long [s]
+
+
+def zmp_reference(feet: np.ndarray, soles: np.ndarray, contact: np.ndarray, fps: float,
+                  roll_m: float | None = None, ramp_s: float | None = None) -> np.ndarray:
+    """(T, 2) ZMP reference of the dynamic gait over the planned footholds (``feet`` (T, 2, 9)
+    rotations, ``soles`` (T, 2, 3) sole centres, ``contact`` (T, 2) the support of every frame).
+
+    Single support: the stance sole centre, moved from ``-roll_m`` to ``+roll_m`` along the foot
+    heading over the phase (heel -> toe).  Double support between two single supports: linear
+    from where the last one ended to where the next one starts (the weight moves to the landed
+    foot while both are down).  Double support before the first / after the last single
+    support: the midpoint of the soles, ramped to / from the stance foot over the last / first
+    ``ramp_s`` of it.  NaN on flight frames (no support: no target)."""
+    roll = ZMP_ROLL_M if roll_m is None else roll_m
+    k = max(1, int(round((ZMP_RAMP_S if ramp_s is None else ramp_s) * fps)))
+    T = len(contact)
+    ref = np.full((T, 2), np.nan)
+    both = contact.all(axis=1)
+    ref[both] = 0.5 * (soles[both, 0, :2] + soles[both, 1, :2])
+    code = contact[:, 0].astype(int) + 2 * contact[:, 1].astype(int)
+    ss = []                                    # single-support runs (start, end)
+    for s in range(2):
+        for a, e in true_runs(code == (1 if s == 0 else 2)):
+            n = e - a
+            w = (np.arange(n) + 0.5) / n * 2 - 1           # -1 .. 1 over the phase
+            hx = feet[a:e, s][:, [0, 3]]
+            hx = hx / np.maximum(np.linalg.norm(hx, axis=1, keepdims=True), 1e-12)
+            ref[a:e] = soles[a:e, s, :2] + (roll * w)[:, None] * hx
+            ss.append((a, e))
+    ss.sort()
+    if not ss:
+        return ref
+    for (a0, e0), (a1, e1) in zip(ss[:-1], ss[1:]):        # between two steps
+        if a1 > e0 and both[e0:a1].all():
+            w = (np.arange(e0, a1) - (e0 - 1)) / (a1 - (e0 - 1))
+            ref[e0:a1] = (1 - w)[:, None] * ref[e0 - 1] + w[:, None] * ref[a1]
+    a, e = ss[0][0], ss[-1][1]
+    n = min(k, a)                                          # first weight shift
+    if n > 0 and both[a - n:a].all():
+        w = (np.arange(1, n + 1) / (n + 1))[:, None]
+        ref[a - n:a] = (1 - w) * ref[a - n:a] + w * ref[a]
+    n = min(k, T - e)                                      # last one
+    if n > 0 and both[e:e + n].all():
+        w = (np.arange(n, 0, -1) / (n + 1))[:, None]
+        ref[e:e + n] = (1 - w) * ref[e:e + n] + w * ref[e - 1]
+    return ref
+
+
+def open_double_support(contact: np.ndarray, fps: float, ds_s: float | None = None) -> np.ndarray:
+    """(T, 2) contact of the dynamic gait: where one foot's single support runs straight into the
+    other's (no frame with both feet down), the landing foot lands ``ds_s / 2`` earlier and the
+    other lifts ``ds_s / 2`` later, so the ZMP has a double support to move across instead of
+    jumping from sole to sole in one frame (the landing servos lag ~50 ms).  Runs keep at least
+    two frames of single support."""
+    from retarget.retime import DYN_DS_MIN_S
+
+    h = max(1, int(round((DYN_DS_MIN_S if ds_s is None else ds_s) * fps / 2)))
+    out = contact.copy()
+    code = contact[:, 0].astype(int) + 2 * contact[:, 1].astype(int)
+    T = len(code)
+    for e in range(1, T):
+        if code[e - 1] in (1, 2) and code[e] in (1, 2) and code[e] != code[e - 1]:
+            old, new = (0, 1) if code[e - 1] == 1 else (1, 0)
+            a = e - 1
+            while a > 0 and code[a - 1] == code[e - 1]:
+                a -= 1
+            b = e
+            while b < T and code[b] == code[e]:
+                b += 1
+            k0 = max(0, min(h, e - a - 2))       # landing earlier, keeping 2 single-support frames
+            k1 = max(0, min(h, b - e - 2))       # lifting later
+            out[e - k0:e, new] = True
+            out[e:e + k1, old] = True
+    return out

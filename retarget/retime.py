@@ -16,6 +16,15 @@ STEP_RETIME = 2.0       # balance mode: stepping clips are slowed by this factor
 DS_MIN_S = 2.0          # ... and each double support next to a step stretched to this duration [s]
 MAX_RETIME = 3.5        # overall slow-down cap
 
+# the dynamic gait (``retarget.gait.zmp_reference``; the static one above is its fallback): human pace,
+# each double support between two steps at least DYN_DS_MIN_S (a generated walk has 1-frame ones),
+# the first weight shift before the first step and the last one after the last step at least
+# DYN_LEAD_DS_MIN_S (the COM needs ~1/omega = 0.15 s per centimetre-scale shift), <= DYN_MAX_RETIME
+DYN_STEP_RETIME = 1.0
+DYN_DS_MIN_S = 0.2
+DYN_LEAD_DS_MIN_S = 0.4
+DYN_MAX_RETIME = 1.5
+
 
 FLIGHT_GROUND_S = 0.15  # balance mode: flight gaps up to this long are grounded (longer ones are real jumps)
 
@@ -48,18 +57,27 @@ def _runs(n: np.ndarray) -> list[tuple[int, int, int]]:
 
 
 def time_warp(contact: np.ndarray, fps: float, *, step_factor: float | None = None,
-              ds_min_s: float | None = None, max_factor: float | None = None) -> np.ndarray:
+              ds_min_s: float | None = None, max_factor: float | None = None,
+              lead_ds_min_s: float | None = None, dynamic: bool = False) -> np.ndarray:
     """Output sample times (in input frames, increasing, same fps) of the balance-mode retiming.
 
     A clip without single support keeps its pace.  With stepping every frame interval is slowed
     by ``step_factor`` (the leg servos lag ~50 ms and lose torque at speed), and every double
     support next to a single support is stretched further until it lasts ``ds_min_s``: the COM
     must travel over the next stance foot there, slowly enough that the lagging servos do not
-    overshoot it.  The overall slow-down is capped at ``max_factor``.
+    overshoot it.  The overall slow-down is capped at ``max_factor``.  ``lead_ds_min_s``: the
+    double support before the first and after the last single support lasts at least this long
+    (default ``ds_min_s``).  ``dynamic=True``: the defaults of the dynamic gait (``DYN_*``).
     """
+    if dynamic:
+        step_factor = DYN_STEP_RETIME if step_factor is None else step_factor
+        ds_min_s = DYN_DS_MIN_S if ds_min_s is None else ds_min_s
+        max_factor = DYN_MAX_RETIME if max_factor is None else max_factor
+        lead_ds_min_s = DYN_LEAD_DS_MIN_S if lead_ds_min_s is None else lead_ds_min_s
     step_factor = STEP_RETIME if step_factor is None else step_factor
     ds_min_s = DS_MIN_S if ds_min_s is None else ds_min_s
     max_factor = MAX_RETIME if max_factor is None else max_factor
+    lead_ds_min_s = ds_min_s if lead_ds_min_s is None else lead_ds_min_s
     T = len(contact)
     code = contact[:, 0].astype(int) + 2 * contact[:, 1].astype(int)
     if T < 2 or not np.isin(code, (1, 2)).any():
@@ -67,14 +85,19 @@ def time_warp(contact: np.ndarray, fps: float, *, step_factor: float | None = No
     dur = np.full(T - 1, float(step_factor))          # output frames per input interval
     runs = _runs(code)
     single = [k in (1, 2) for _, _, k in runs]
+    first = single.index(True)
+    last = len(single) - 1 - single[::-1].index(True)
     for i, (a, e, k) in enumerate(runs):
+        need = ds_min_s
         if single[i] and i + 1 < len(runs) and single[i + 1]:        # one foot straight onto the other
             lo, hi = max(e - 2, 0), min(e + 1, T - 1)
         elif k == 3 and ((i > 0 and single[i - 1]) or (i + 1 < len(runs) and single[i + 1])):
             lo, hi = max(a - 1, 0), min(e, T - 1)     # the intervals touching the double support
+            if i < first or i > last:
+                need = max(ds_min_s, lead_ds_min_s)
         else:
             continue
-        dur[lo:hi] = np.maximum(dur[lo:hi], ds_min_s * fps / max(hi - lo, 1))
+        dur[lo:hi] = np.maximum(dur[lo:hi], need * fps / max(hi - lo, 1))
     total = dur.sum()
     cap = max_factor * (T - 1)
     if total > cap:                                   # keep the shape, cap the length

@@ -644,7 +644,8 @@ def window_solver(robot: LoadedRobot, N: int, fps: float) -> WindowSolver:
 def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: float, fps: float,
            acc_weight: float = 1e-4, penalty: float = BALANCE_PENALTY, A_com: list[np.ndarray] | None = None,
            b_com: list[np.ndarray] | None = None, c_target: np.ndarray | None = None,
-           target_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+           target_weight: float = 0.0, zmp_target: np.ndarray | None = None,
+           zmp_weight: float = 0.0, ref_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Balance preview: the COM path closest to ``c_ref`` whose COM and cart-table ZMP stay in support.
 
     ``c_ref`` (T, 2) COM xy of the per-frame IK [m]; ``A[t]`` (m_t, 2), ``b[t]`` (m_t,) the support
@@ -654,6 +655,10 @@ def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: floa
     penalty), so the QP is always feasible; returns (c (T, 2), slack (2, T)) [m].
     ``A_com``/``b_com``: a separate (tighter) polygon for the COM itself; ``c_target`` (T, 2) with
     NaN rows: points the COM is pulled to with ``target_weight`` (stance-foot centres).
+    ``zmp_target`` (T, 2) with NaN rows: the ZMP reference of a dynamic gait, tracked with
+    ``zmp_weight`` (``zmp_weight |p_t - p*_t|^2``: with a small ``acc_weight`` this is the
+    finite-horizon form of ZMP preview control of the cart-table model); ``ref_weight`` scales
+    the pull to ``c_ref`` (1: the static plan's cost).
     """
     T = len(c_ref)
     k = zc / 9.81 * fps ** 2
@@ -686,7 +691,7 @@ def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: floa
     if not rhs:
         return c_ref.copy(), np.zeros((2, T))
     # Hessian: 2 I + 2 acc_weight fps^4 D^T D on the COM block (D: second differences), 0 on slacks
-    hi, hj, hv = list(range(2 * T)), list(range(2 * T)), [2.0] * (2 * T)
+    hi, hj, hv = list(range(2 * T)), list(range(2 * T)), [2.0 * ref_weight] * (2 * T)
     wa = 2 * acc_weight * fps ** 4
     for t in range(1, T - 1):
         for a in range(2):
@@ -698,7 +703,25 @@ def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: floa
                     hj.append(j)
                     hv.append(wa * ci_ * cj)
     g = np.zeros(nz)
-    g[: 2 * T] = -2 * c_ref.reshape(-1)
+    g[: 2 * T] = -2 * ref_weight * c_ref.reshape(-1)
+    if zmp_target is not None and zmp_weight > 0:      # + w |M c - p*|^2 on the frames with a target
+        from scipy.sparse import coo_matrix
+
+        pt = np.asarray(zmp_target, float).reshape(-1)
+        on = np.flatnonzero(np.isfinite(pt))
+        mr, mc, mv = [], [], []                  # M: c (2T) -> cart-table ZMP (2T), rest at both ends
+        for t in range(T):
+            for a in range(2):
+                for tt, w in ((t - 1, -k), (t, 1 + 2 * k), (t + 1, -k)):
+                    mr.append(2 * t + a)
+                    mc.append(2 * sel(tt) + a)
+                    mv.append(w)
+        M = coo_matrix((mv, (mr, mc)), shape=(2 * T, 2 * T)).tocsr()[on]
+        Hz = (2.0 * zmp_weight * (M.T @ M)).tocoo()
+        hi += Hz.row.tolist()
+        hj += Hz.col.tolist()
+        hv += Hz.data.tolist()
+        g[: 2 * T] -= 2.0 * zmp_weight * (M.T @ pt[on])
     if c_target is not None and target_weight > 0:     # + w |c_t - target_t|^2 where a target is given
         tgt = np.asarray(c_target, float).reshape(-1)
         on = np.flatnonzero(np.isfinite(tgt))

@@ -135,6 +135,9 @@ STEP_CENTRE_WEIGHT = 20.0  # stepping clips: pull of the COM to ``support_centre
 CENTRE_WEIGHT = 0.0     # pull of the planned COM to the stance-foot centre in single support (measured: 10, 100 worse)
 FOOTHOLD_ITERATIONS = 3  # footholds re-planned from the solution while a stance sole misses its foothold ...
 FOOTHOLD_TOL_M = 0.005   # ... by more than this [m]
+DYN_ZMP_WEIGHT = 100.0  # dynamic gait: ZMP reference tracking weight of the preview QP [1/m^2] ...
+DYN_REF_WEIGHT = 0.1    # ... pull to the per-frame COM path (shifted with the steps) ...
+DYN_ACC_WEIGHT = 1e-4   # ... and COM acceleration penalty [s^4]
 QP_ACC_WEIGHT = 0.1     # COM acceleration penalty of the preview QP (slow, early weight shifts: the
                         # lateral rocking mode of the position-servo stance is ~2 Hz, damping ratio ~0.4)
 
@@ -157,8 +160,9 @@ def support_centre_path(centre: np.ndarray, single: np.ndarray) -> np.ndarray:
 
 
 def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any], *, keep_going: bool,
-                 skip: np.ndarray | None = None) -> dict[str, Any]:
-    """Balance-aware re-solve of a per-frame result (see the module docstring)."""
+                 skip: np.ndarray | None = None, gait_plan: str = "dynamic") -> dict[str, Any]:
+    """Balance-aware re-solve of a per-frame result (see the module docstring).  ``gait_plan``
+    ("dynamic" or "static") picks the COM plan of a clip with single support."""
     from retarget.api import solve_frames
     from retarget.solver import com_qp
 
@@ -177,7 +181,8 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     if gait.CROUCH_M > 0 and stepping:     # stepping: a crouched walk at constant height
         tg, crouch_dz = gait.crouch(rob, tg, fps=fps)
     tg_steps = tg
-    plan = support_phases(tg.contact, fps)
+    dynamic = stepping and gait_plan == "dynamic"
+    plan = tg.contact.copy() if dynamic else support_phases(tg.contact, fps)
     single = plan.sum(axis=1) == 1
     c_ref = com0[:, :2]
     step_shift = np.zeros((T, 2))
@@ -196,8 +201,15 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
         w_centre = CENTRE_WEIGHT
         if gait.FOOTSTEPS and stepping:
             centre, w_centre = support_centre_path(centre, single), STEP_CENTRE_WEIGHT
-        c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
-                               c_target=centre, target_weight=w_centre)
+        if dynamic:     # ZMP preview over the footholds; the COM itself may leave the polygon
+            zref = gait.zmp_reference(feet_p, soles_p, plan, fps)
+            none = [np.zeros((0, 2))] * T
+            c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=DYN_ACC_WEIGHT, A_com=none,
+                                   b_com=[np.zeros(0)] * T, zmp_target=zref, zmp_weight=DYN_ZMP_WEIGHT,
+                                   ref_weight=DYN_REF_WEIGHT)
+        else:
+            c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
+                                   c_target=centre, target_weight=w_centre)
         if it == 0 and np.abs(c_star - c_ref).max() < 1e-3 and not stepping:
             out = _copy(res)                 # already balanced: keep the per-frame solution
             break
@@ -229,7 +241,13 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
         # the load follows the plan: on the stance foot until the COM has moved (support_phases),
         # not from the swing foot's touch-down (measured: the stance leg then sags at every landing,
         # the robot rolls 2 deg onto the new foot's edge)
-        off = sag_offsets(rob, out["q"], out["base_pos"], out["base_quat"], plan)
+        load = None
+        if dynamic:      # in double support the load follows the planned ZMP, not the COM
+            acc = np.zeros_like(c_star)
+            acc[1:-1] = (c_star[2:] - 2 * c_star[1:-1] + c_star[:-2]) * fps ** 2
+            load = c_star - zc / G * acc
+        off = sag_offsets(rob, out["q"], out["base_pos"], out["base_quat"], plan, load_point=load,
+                          fps=fps if dynamic else None)
         out["q_planned"] = out["q"].copy()
         q_cmd = np.clip(out["q"] + off, rob.lower, rob.upper)
         step = cfg.max_speed_rad_s / fps            # the streamed targets keep the servo speed bound
@@ -242,6 +260,7 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     nanmin = lambda a: round(float(np.nanmin(a)) * 1000, 2) if np.isfinite(a).any() else None  # noqa: E731
     req = cfg.balance.margin_m
     out["balance_summary"] = {
+        "gait_plan": (gait_plan if stepping else None),     # COM plan of a clip with single support
         "deviation": {   # what balancing changed relative to the plain per-frame IK
             "com_shift_max_mm": round(float(np.abs(com1[:, :2] - com0[:, :2]).max()) * 1000, 2),
             "base_shift_max_mm": round(float(np.abs(out["base_pos"] - res["base_pos"]).max()) * 1000, 2),

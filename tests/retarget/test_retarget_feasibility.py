@@ -185,9 +185,10 @@ def test_bent_knee_targets_keep_the_robot_segment_lengths_and_point_forward():
         assert np.all(fwd[reach] > 0)                                 # knees bend forward
 
 
-def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
+def test_static_gait_slows_a_walk_and_centres_the_com_over_the_stance_foot():
     walk = synthetic_clip("walk", 2.0, seed=3)
-    traj, s = retarget_motion(walk, balance=True, quality=False)
+    traj, s = retarget_motion(walk, balance=True, quality=False, gait="static")
+    assert s["gait_plan"] == "static"
     assert s["retime_factor"] >= STEP_RETIME and traj.fps == FPS
     assert traj.n_frames == s["frames"] == round((len(walk) - 1) * s["retime_factor"]) + 1
     assert traj.reference.shape[0] == traj.n_frames          # the reference is the slowed human motion
@@ -196,7 +197,7 @@ def test_balance_mode_slows_a_walk_and_centres_the_com_over_the_stance_foot():
     assert sup["zmp_margin_min_mm_after"] > sup["zmp_margin_min_mm_before"] + 40
     dev = s["deviation"]
     assert dev["crouch_mm_mean"] > 0 and len(dev["foothold_moves_mm"]) >= 1   # crouched, footholds planned
-    _, plain = retarget_motion(walk, balance=True, retime=1.0, quality=False)
+    _, plain = retarget_motion(walk, balance=True, retime=1.0, quality=False, gait="static")
     assert plain["retime_factor"] == 1.0 and plain["frames"] == len(walk)
     with pytest.raises(Exception, match="retime"):
         retarget_motion(walk, balance=True, retime=0.5, quality=False)

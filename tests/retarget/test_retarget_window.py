@@ -28,8 +28,8 @@ def test_smoothing_keeps_bounds_and_reduces_acceleration(walk):
     assert abs(q1["keypoint_error_mm"]["median"] - q0["keypoint_error_mm"]["median"]) < 3.0
 
 
-def test_balance_moves_zmp_towards_support(walk):
-    traj, s = retarget_motion(walk, balance=True, retime=1.0)     # at human pace (no slow-down)
+def test_static_gait_moves_zmp_towards_support(walk):
+    traj, s = retarget_motion(walk, balance=True, retime=1.0, gait="static")   # at human pace (no slow-down)
     sup = s["support"]
     assert s["mode"] == "balance"
     assert sup["zmp_margin_min_mm_before"] < -50                     # the human walk is not balanced as is
