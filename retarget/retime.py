@@ -22,6 +22,7 @@ MAX_RETIME = 3.5        # overall slow-down cap
 # DYN_LEAD_DS_MIN_S (the COM needs ~1/omega = 0.15 s per centimetre-scale shift), <= DYN_MAX_RETIME
 DYN_STEP_RETIME = 1.0
 DYN_DS_MIN_S = 0.2
+DYN_SS_MIN_S = 0.35     # ... and each single support (a swing) at least this long (a 0.2 s swing lands late, tilted)
 DYN_LEAD_DS_MIN_S = 0.4
 DYN_MAX_RETIME = 1.5
 
@@ -58,7 +59,8 @@ def _runs(n: np.ndarray) -> list[tuple[int, int, int]]:
 
 def time_warp(contact: np.ndarray, fps: float, *, step_factor: float | None = None,
               ds_min_s: float | None = None, max_factor: float | None = None,
-              lead_ds_min_s: float | None = None, dynamic: bool = False) -> np.ndarray:
+              lead_ds_min_s: float | None = None, ss_min_s: float | None = None,
+              dynamic: bool = False) -> np.ndarray:
     """Output sample times (in input frames, increasing, same fps) of the balance-mode retiming.
 
     A clip without single support keeps its pace.  With stepping every frame interval is slowed
@@ -67,13 +69,15 @@ def time_warp(contact: np.ndarray, fps: float, *, step_factor: float | None = No
     must travel over the next stance foot there, slowly enough that the lagging servos do not
     overshoot it.  The overall slow-down is capped at ``max_factor``.  ``lead_ds_min_s``: the
     double support before the first and after the last single support lasts at least this long
-    (default ``ds_min_s``).  ``dynamic=True``: the defaults of the dynamic gait (``DYN_*``).
+    (default ``ds_min_s``); ``ss_min_s``: every single support lasts at least this long (default 0:
+    no minimum).  ``dynamic=True``: the defaults of the dynamic gait (``DYN_*``).
     """
     if dynamic:
         step_factor = DYN_STEP_RETIME if step_factor is None else step_factor
         ds_min_s = DYN_DS_MIN_S if ds_min_s is None else ds_min_s
         max_factor = DYN_MAX_RETIME if max_factor is None else max_factor
         lead_ds_min_s = DYN_LEAD_DS_MIN_S if lead_ds_min_s is None else lead_ds_min_s
+        ss_min_s = DYN_SS_MIN_S if ss_min_s is None else ss_min_s
     step_factor = STEP_RETIME if step_factor is None else step_factor
     ds_min_s = DS_MIN_S if ds_min_s is None else ds_min_s
     max_factor = MAX_RETIME if max_factor is None else max_factor
@@ -89,6 +93,9 @@ def time_warp(contact: np.ndarray, fps: float, *, step_factor: float | None = No
     last = len(single) - 1 - single[::-1].index(True)
     for i, (a, e, k) in enumerate(runs):
         need = ds_min_s
+        if single[i] and ss_min_s:                                    # a swing of at least ss_min_s
+            lo, hi = max(a - 1, 0), min(e, T - 1)
+            dur[lo:hi] = np.maximum(dur[lo:hi], ss_min_s * fps / max(hi - lo, 1))
         if single[i] and i + 1 < len(runs) and single[i + 1]:        # one foot straight onto the other
             lo, hi = max(e - 2, 0), min(e + 1, T - 1)
         elif k == 3 and ((i > 0 and single[i - 1]) or (i + 1 < len(runs) and single[i + 1])):
