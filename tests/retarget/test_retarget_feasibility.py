@@ -204,14 +204,17 @@ def test_static_gait_slows_a_walk_and_centres_the_com_over_the_stance_foot():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("gait", ["dynamic", "static"])  # the default and its fallback
 @pytest.mark.parametrize("base", [19, 5, 2])      # stepping, walking, turning
-def test_corpus_stepping_clip_passes_the_dynamic_check(base):
+def test_corpus_stepping_clip_passes_the_dynamic_check(base, gait):
     from parco.corpus.build import CorpusConfig, make_base
     from sim.api import check_trajectory
 
     clip = make_base(CorpusConfig(), base, with_mirror=False)[0]
     spec = default_robot()
     traj, s = retarget_motion(np.asarray(clip.rendered.joints, float), spec, balance=True, keep_going=True,
-                              fps=FPS, quality=False)
+                              fps=FPS, quality=False, gait=gait)
+    assert s["gait_plan"] == gait
+    assert s["retime_factor"] <= 1.5 if gait == "dynamic" else s["retime_factor"] >= 2.0   # human pace / slowed
     rep = check_trajectory(traj, spec)
     assert rep.passed, (rep.reason, s["retime_factor"])
