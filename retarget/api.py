@@ -207,8 +207,15 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     from retarget.retime import ground_flight, resample, time_warp
 
     ground = ground_flight(tg.contact, fps_) if balance else np.zeros(len(joints), bool)
-    if ground.any():
-        tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None])
+    low = np.zeros((len(joints), 2), bool)
+    if balance:
+        from parco.cleanup import foot_measures
+        from retarget.retime import low_foot_support
+
+        low = low_foot_support(tg.contact | ground[:, None], foot_measures(joints, fps_)[0],
+                               rob.cfg.foot.contact_height_m, fps_)
+    if ground.any() or low.any():
+        tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low)
     if retime is None:
         times = (time_warp(tg.contact, fps_, dynamic=gait == "dynamic") if balance
                  else np.arange(len(joints), dtype=float))
@@ -225,8 +232,9 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         bad = resample(bad.astype(float), times) > 0
         tg = scale_motion(joints, fps_, rob.cfg, rob.rest)
         ground = resample(ground.astype(float), times) > 0
-        if ground.any():
-            tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None])
+        low = resample(low.astype(float), times) > 0
+        if ground.any() or low.any():
+            tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low)
     if not (slowed and balance):
         res = solve_frames(rob, tg, fps_, keep_going=keep_going, skip=bad)
     t_ik = time.perf_counter()
@@ -254,6 +262,7 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     summary: dict[str, Any] = {
         "robot": rob.name, "frames": int(len(joints)), "fps": fps_, "mode": mode,
         "retime_factor": round(float(factor), 3), "flight_frames_grounded": int(ground.sum()),
+        "flight_frames_on_low_foot": int(low.any(axis=1).sum()),
         "scale": round(tg.scale, 5), "human_height_m": round(tg.human_height_m, 3),
         "robot_height_m": round(rob.rest.height, 3),
         "seconds": {"load": round(t_load - t0, 4), "per_frame_ik": round(t_ik - t_load, 4),

@@ -45,6 +45,26 @@ def ground_flight(contact: np.ndarray, fps: float, max_s: float | None = None) -
     return out
 
 
+def low_foot_support(contact: np.ndarray, height: np.ndarray, height_m: float, fps: float,
+                     max_s: float | None = None) -> np.ndarray:
+    """(T, 2) bool mask of the frames to put one foot in contact on: in each flight (neither foot
+    in ``contact``) longer than ``max_s`` (shorter ones are ``ground_flight``'s) during which the
+    lower toe stays below ``height_m`` on every frame (``height`` (T, 2) toe heights, human m), the
+    foot that is lower on average over the flight.  A generated walk slides or pivots a low foot
+    faster than the contact speed (0.5-0.9 m/s measured) while the other swings -- not a jump, which
+    lifts both feet above the contact height; open-loop servos cannot fly, so that foot stands."""
+    max_s = FLIGHT_GROUND_S if max_s is None else max_s
+    flight = ~contact.any(axis=1)
+    out = np.zeros(contact.shape, bool)
+    for a, e, k in _runs(flight.astype(int)):
+        if k != 1 or (e - a) / fps <= max_s + 1e-9:
+            continue
+        h = height[a:e]
+        if np.all(h.min(axis=1) < height_m):
+            out[a:e, int(np.argmin(h.mean(axis=0)))] = True
+    return out
+
+
 def _runs(n: np.ndarray) -> list[tuple[int, int, int]]:
     """Runs of an equal support code (left + 2 right): (start, end, code)."""
     runs, t = [], 0

@@ -268,3 +268,18 @@ def test_needs_static_fallback_only_for_a_failed_dynamic_plan():
     assert not needs_static_fallback({"gait_plan": "static"}, fail)
     assert not needs_static_fallback({"gait_plan": None}, fail)
     assert not needs_static_fallback({}, fail)
+
+
+def test_low_foot_support_stands_a_sliding_foot_but_not_a_jump():
+    from retarget.retime import low_foot_support
+
+    c = _contact("3" * 5 + "0" * 8 + "3" * 5)
+    h = np.zeros((len(c), 2))
+    h[5:13] = [0.02, 0.12]                     # left toe low (sliding), right foot swinging
+    out = low_foot_support(c, h, 0.05, FPS)
+    assert out[5:13, 0].all() and not out[:, 1].any() and not out[:5].any() and not out[13:].any()
+    h[5:13] = [0.02, 0.12]
+    h[8] = [0.08, 0.15]                        # one frame with both feet high: a hop, left alone
+    assert not low_foot_support(c, h, 0.05, FPS).any()
+    short = _contact("3" * 5 + "0" * 3 + "3" * 5)   # a 0.15 s gap: ground_flight's (both feet)
+    assert not low_foot_support(short, np.zeros((len(short), 2)), 0.05, FPS).any()
