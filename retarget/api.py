@@ -22,6 +22,7 @@ from retarget.trajectory import STATUS_ACCEPTABLE, STATUS_FAILED, STATUS_INPUT_N
 
 
 EXTRAPOLATE = True      # initial guess = constant-velocity prediction from the last two frames
+GAITS = ("dynamic", "static")   # balance-mode plans of a clip with steps (``retarget_motion(gait=)``)
 TOUCHDOWN_REACH_M = 0.015   # balance mode: a landing sole this close to its planned foothold is put on it
 
 
@@ -172,8 +173,13 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         smooth: re-solve in windows with an acceleration penalty (implied by ``balance``).
         fps: frame rate for an array input (default 20).
         quality: compute the quality summary (``retarget.quality.summarize``).
+        gait: with ``balance``, the plan of a clip with single support: "dynamic" (default: a ZMP
+            preview over planned footholds at about the human's pace, ``retime.time_warp(dynamic=True)``)
+            or "static" (the COM carried over each stance foot, slowed up to x3.5); reported as
+            ``summary["gait_plan"]`` (None for a clip without steps).  ``parco run`` re-plans
+            with "static" when the dynamic plan fails the MuJoCo check.
         retime: slow the motion by this factor (>= 1) before retargeting, at the same fps.
-            Default: 1 without ``balance``; with it ``retarget.window.retime_factor`` (stepping
+            Default: 1 without ``balance``; with it ``retarget.retime.time_warp`` (stepping
             clips are slowed until each double support lasts long enough to shift the weight).
             The factor is reported as ``summary["retime_factor"]``; the trajectory is longer.
 
@@ -188,6 +194,8 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     from retarget.robots import default_robot
 
     t0 = time.perf_counter()
+    if gait not in GAITS:
+        raise RetargetError(f"gait {gait!r} is unknown; expected one of {', '.join(GAITS)}")
     spec = robot if robot is not None else default_robot()
     joints, fps_, text = _joints_of(motion, fps)
     joints, bad = _fill_nan(joints)

@@ -18,6 +18,9 @@ def build_parser(prog: str = "parco retarget") -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="retarget config TOML (default: retarget.toml beside the MJCF)")
     p.add_argument("--balance", action="store_true",
                    help="windowed re-solve keeping COM and cart-table ZMP inside the support polygon")
+    p.add_argument("--gait", choices=("dynamic", "static"), default="dynamic",
+                   help="with --balance, a clip with steps: 'dynamic' (ZMP preview, the human's pace; default) or "
+                        "'static' (COM over the stance foot, slowed up to x3.5; parco run's fallback)")
     p.add_argument("--smooth", action="store_true", help="windowed re-solve with an acceleration penalty")
     p.add_argument("--keep-going", action="store_true",
                    help="flag failed / unreachable / NaN frames in the status array instead of stopping")
@@ -46,7 +49,7 @@ def main(args: argparse.Namespace) -> int:
     spec = resolve_robot(args.robot, args.config)
     motion = _load_motion(Path(args.motion), args.fps)
     traj, summary = retarget_motion(motion, spec, balance=args.balance, smooth=args.smooth,
-                                    keep_going=args.keep_going, fps=args.fps)
+                                    keep_going=args.keep_going, fps=args.fps, gait=args.gait)
     traj.save(args.output)
     if args.report:
         from retarget.quality import write_report
@@ -59,7 +62,8 @@ def main(args: argparse.Namespace) -> int:
         write_report(args.report, traj, rob, summary, contact=contact)
     q = summary.get("quality", {})
     print(f"retargeted {summary['frames']} frames onto {summary['robot']} in {summary['seconds']['total']:.2f} s "
-          f"({summary['mode']}); keypoint error median {q.get('keypoint_error_mm', {}).get('median', float('nan'))} mm")
+          f"({summary['mode']}{', ' + summary['gait_plan'] + ' gait' if summary.get('gait_plan') else ''}, "
+          f"retime x{summary['retime_factor']:.2f}); keypoint error median {q.get('keypoint_error_mm', {}).get('median', float('nan'))} mm")
     print(q.get("verdict", ""))
     if args.report:
         print(f"report: {Path(args.report) / 'quality.json'}")

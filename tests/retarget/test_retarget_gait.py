@@ -283,3 +283,11 @@ def test_low_foot_support_stands_a_sliding_foot_but_not_a_jump():
     assert not low_foot_support(c, h, 0.05, FPS).any()
     short = _contact("3" * 5 + "0" * 3 + "3" * 5)   # a 0.15 s gap: ground_flight's (both feet)
     assert not low_foot_support(short, np.zeros((len(short), 2)), 0.05, FPS).any()
+
+
+def test_unknown_gait_is_a_one_line_error():
+    from retarget.errors import RetargetError
+    from retarget.synthetic import synthetic_clip
+
+    with pytest.raises(RetargetError, match="gait 'fast' is unknown; expected one of dynamic, static"):
+        retarget_motion(synthetic_clip("walk", 1.0), balance=True, gait="fast")
