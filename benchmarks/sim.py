@@ -17,8 +17,9 @@
    Modes (``--modes``): ``plain`` (no balance), ``static`` (balance mode with the static gait
    only, the session-2 balance mode), ``balance`` (what ``parco run`` does: the dynamic gait, and
    the static gait once more where the dynamic plan fails the check,
-   ``parco.pipeline.needs_static_fallback``; the "dynamic" column counts the clips the dynamic
-   plan alone passes).  ``--robustness``: the checks also run the perturbed reruns (friction ±30 %,
+   ``parco.pipeline.needs_static_fallback``; "1st check" counts the clips that pass without the
+   fallback, "plans d/s" how many passing-or-final plans were dynamic / static).  "s/100 fr" is
+   the retarget + check wall time per 100 input frames (both tries after a fallback).  ``--robustness``: the checks also run the perturbed reruns (friction ±30 %,
    servo gain ±20 %, +20 ms delay) and the table adds their pass rate.
 """
 from __future__ import annotations
@@ -215,7 +216,7 @@ def print_table(table: dict, modes) -> None:
     for m in cols:
         head += f" | {m + ' pass':>12} {'retime med/max':>15}"
         if m == "balance":
-            head += f" {'dynamic pass':>12} {'plans d/s':>9}"
+            head += f" {'1st check':>12} {'plans d/s':>9}"
         head += f" {'reruns':>6} {'s/100 fr':>8}"
     print(head)
     for beh in [*BEHAVIOURS, "real clip"]:
