@@ -352,6 +352,8 @@ def bend_knees(rob: LoadedRobot, tg: Targets) -> Targets:
 
 # --- dynamic gait (the default of the balance mode; the static plan above is its fallback) ---------
 ZMP_ROLL_M = 0.01       # the ZMP reference rolls heel -> toe over a stance phase, +-this from the sole centre [m]
+ZMP_ROLL_FULL_S = 0.6   # ... over a stance of at most this long; a longer one rolls less (same speed: a
+                        # one-leg stand settles over the sole centre)
 ZMP_RAMP_S = 0.3        # the first / last weight shift of a walk: mid-stance -> stance foot over at most this long [s]
 
 
@@ -361,7 +363,7 @@ def zmp_reference(feet: np.ndarray, soles: np.ndarray, contact: np.ndarray, fps:
     rotations, ``soles`` (T, 2, 3) sole centres, ``contact`` (T, 2) the support of every frame).
 
     Single support: the stance sole centre, moved from ``-roll_m`` to ``+roll_m`` along the foot
-    heading over the phase (heel -> toe).  Double support between two single supports: linear
+    heading over the phase (heel -> toe; less in a stance longer than ``ZMP_ROLL_FULL_S``).  Double support between two single supports: linear
     from where the last one ended to where the next one starts (the weight moves to the landed
     foot while both are down).  Double support before the first / after the last single
     support: the midpoint of the soles, ramped to / from the stance foot over the last / first
@@ -377,7 +379,7 @@ def zmp_reference(feet: np.ndarray, soles: np.ndarray, contact: np.ndarray, fps:
     for s in range(2):
         for a, e in true_runs(code == (1 if s == 0 else 2)):
             n = e - a
-            w = (np.arange(n) + 0.5) / n * 2 - 1           # -1 .. 1 over the phase
+            w = ((np.arange(n) + 0.5) / n * 2 - 1) * min(1.0, ZMP_ROLL_FULL_S * fps / n)   # -1 .. 1 over the phase
             hx = feet[a:e, s][:, [0, 3]]
             hx = hx / np.maximum(np.linalg.norm(hx, axis=1, keepdims=True), 1e-12)
             ref[a:e] = soles[a:e, s, :2] + (roll * w)[:, None] * hx

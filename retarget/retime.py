@@ -16,15 +16,17 @@ STEP_RETIME = 2.0       # balance mode: stepping clips are slowed by this factor
 DS_MIN_S = 2.0          # ... and each double support next to a step stretched to this duration [s]
 MAX_RETIME = 3.5        # overall slow-down cap
 
-# the dynamic gait (``retarget.gait.zmp_reference``; the static one above is its fallback): human pace,
-# each double support between two steps at least DYN_DS_MIN_S (a generated walk has 1-frame ones),
+# the dynamic gait (``retarget.gait.zmp_reference``; the static one above is its fallback): near human pace
+# (x DYN_STEP_RETIME: measured on the 30 corpus stepping/walking/turning clips of benchmarks/sim.py, x1.0
+# passes all nominally but only 24 pass all five perturbed reruns, x1.15 27, x1.25 29 with one nominal
+# failure), each double support between two steps at least DYN_DS_MIN_S (a generated walk has 1-frame ones),
 # the first weight shift before the first step and the last one after the last step at least
 # DYN_LEAD_DS_MIN_S (the COM needs ~1/omega = 0.15 s per centimetre-scale shift), <= DYN_MAX_RETIME
-DYN_STEP_RETIME = 1.0
+DYN_STEP_RETIME = 1.15
 DYN_DS_MIN_S = 0.2
 DYN_SS_MIN_S = 0.35     # ... and each single support (a swing) at least this long (a 0.2 s swing lands late, tilted)
 DYN_LEAD_DS_MIN_S = 0.4
-DYN_MAX_RETIME = 1.5
+DYN_MAX_RETIME = 1.6
 
 
 FLIGHT_GROUND_S = 0.15  # balance mode: flight gaps up to this long are grounded (longer ones are real jumps)
