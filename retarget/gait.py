@@ -4,6 +4,8 @@
 keeps it until ``SHIFT_S`` after touch-down; ``swing_clearance`` is a minimum swing-foot height
 profile; ``plan_footsteps`` holds the stance feet on footholds and plans the swing paths; ``flat_feet`` replaces the toe targets by those of a flat foot; ``balance_speed_bounds``
 is the per-joint step bound of the re-solve (``[balance] leg_max_speed_rad_s`` on the legs).
+The dynamic gait (the default plan) adds ``zmp_reference`` (the ZMP reference of the preview QP)
+and ``open_double_support`` (a double support between two single supports that touch).
 """
 from __future__ import annotations
 

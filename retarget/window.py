@@ -11,11 +11,15 @@ ZMP ``c - (z_c / g) c''`` stay inside the polygons (a preview over the whole cli
 is always feasible); the per-frame IK is then re-run with a strong COM-tracking cost.  The robot
 shifts its weight over the stance foot and slows COM accelerations; the changes are reported as
 deviations from the human reference.  Clips with single support (stepping, walking, turning) are
-walked as a crouched static gait: the footholds are planned first (``gait.plan_footsteps``, within
-reach), the COM plan is carried from foot centre to foot centre over them
-(``support_centre_path``), the body's and knees' targets follow the plan (``gait.crouch``,
-``gait.shift_body``, ``gait.bend_knees``), and the COM plan is redone over the real landings when a
-foot misses its foothold (``FOOTHOLD_ITERATIONS``).
+walked on footholds planned first (``gait.plan_footsteps``, within reach), the body's and knees'
+targets following the plan (``gait.crouch``, ``gait.shift_body``, ``gait.bend_knees``), and the COM
+plan redone over the real landings when a foot misses its foothold (``FOOTHOLD_ITERATIONS``).  The
+COM plan is either dynamic (``gait_plan="dynamic"``, the default: the QP tracks the ZMP reference
+``gait.zmp_reference`` -- heel to toe under the stance foot, foot to foot across double support --
+with the COM free, the ZMP preview control of the cart-table model over the whole clip; the servo
+feed-forward uses the planned motion's torques, ``compliance.sag_offsets(fps=)``) or static
+(``"static"``, the fallback: the COM carried from foot centre to foot centre, ``support_centre_path``,
+kept inside the stance foot, ``SINGLE_MARGIN_M``).
 
 Smoothing (``solve_windows``):
 
