@@ -6,7 +6,10 @@ shift (0.1-0.2 s of double support) excites it and the COM overshoots the stance
 ``time_warp`` slows every step by ``STEP_RETIME`` and stretches each double support next to a
 single support to ``DS_MIN_S``, capped at ``MAX_RETIME`` overall; ``ground_flight`` turns short
 flight gaps into double support.  ``retarget.api.retarget_motion`` applies them in balance mode
-and reports ``retime_factor`` and ``flight_frames_grounded``.
+and reports ``retime_factor`` and ``flight_frames_grounded``.  That is the static gait's timing
+(``gait="static"``, the fallback); the dynamic gait (the default) uses ``time_warp(dynamic=True)``:
+the human's pace x1.15 with only too-short double supports, swings and first/last weight shifts
+stretched (``DYN_*``).  ``low_foot_support`` stands a long flight on a foot that stays low.
 """
 from __future__ import annotations
 
