@@ -22,6 +22,7 @@ from retarget.trajectory import STATUS_ACCEPTABLE, STATUS_FAILED, STATUS_INPUT_N
 
 
 EXTRAPOLATE = True      # initial guess = constant-velocity prediction from the last two frames
+GAITS = ("dynamic", "static")   # balance-mode plans of a clip with steps (``retarget_motion(gait=)``)
 TOUCHDOWN_REACH_M = 0.015   # balance mode: a landing sole this close to its planned foothold is put on it
 
 
@@ -159,7 +160,8 @@ def _resample_result(res: dict[str, Any], times: np.ndarray) -> dict[str, Any]:
 
 def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bool = False,
                     keep_going: bool = False, smooth: bool = False, fps: float | None = None,
-                    quality: bool = True, retime: float | None = None) -> tuple[JointTrajectory, dict]:
+                    quality: bool = True, retime: float | None = None,
+                    gait: str = "dynamic") -> tuple[JointTrajectory, dict]:
     """Retarget a motion onto a robot.
 
     Args:
@@ -171,8 +173,13 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         smooth: re-solve in windows with an acceleration penalty (implied by ``balance``).
         fps: frame rate for an array input (default 20).
         quality: compute the quality summary (``retarget.quality.summarize``).
+        gait: with ``balance``, the plan of a clip with single support: "dynamic" (default: a ZMP
+            preview over planned footholds at about the human's pace, ``retime.time_warp(dynamic=True)``)
+            or "static" (the COM carried over each stance foot, slowed up to x3.5); reported as
+            ``summary["gait_plan"]`` (None for a clip without steps).  ``parco run`` re-plans
+            with "static" when the dynamic plan fails the MuJoCo check.
         retime: slow the motion by this factor (>= 1) before retargeting, at the same fps.
-            Default: 1 without ``balance``; with it ``retarget.window.retime_factor`` (stepping
+            Default: 1 without ``balance``; with it ``retarget.retime.time_warp`` (stepping
             clips are slowed until each double support lasts long enough to shift the weight).
             The factor is reported as ``summary["retime_factor"]``; the trajectory is longer.
 
@@ -187,6 +194,8 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     from retarget.robots import default_robot
 
     t0 = time.perf_counter()
+    if gait not in GAITS:
+        raise RetargetError(f"gait {gait!r} is unknown; expected one of {', '.join(GAITS)}")
     spec = robot if robot is not None else default_robot()
     joints, fps_, text = _joints_of(motion, fps)
     joints, bad = _fill_nan(joints)
@@ -206,10 +215,18 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     from retarget.retime import ground_flight, resample, time_warp
 
     ground = ground_flight(tg.contact, fps_) if balance else np.zeros(len(joints), bool)
-    if ground.any():
-        tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None])
+    low = np.zeros((len(joints), 2), bool)
+    if balance:
+        from parco.cleanup import foot_measures
+        from retarget.retime import low_foot_support
+
+        low = low_foot_support(tg.contact | ground[:, None], foot_measures(joints, fps_)[0],
+                               rob.cfg.foot.contact_height_m, fps_)
+    if ground.any() or low.any():
+        tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low)
     if retime is None:
-        times = time_warp(tg.contact, fps_) if balance else np.arange(len(joints), dtype=float)
+        times = (time_warp(tg.contact, fps_, dynamic=gait == "dynamic") if balance
+                 else np.arange(len(joints), dtype=float))
     elif np.isfinite(retime) and retime >= 1.0:
         times = np.linspace(0.0, len(joints) - 1, int(round((len(joints) - 1) * retime)) + 1)
     else:
@@ -223,8 +240,9 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         bad = resample(bad.astype(float), times) > 0
         tg = scale_motion(joints, fps_, rob.cfg, rob.rest)
         ground = resample(ground.astype(float), times) > 0
-        if ground.any():
-            tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None])
+        low = resample(low.astype(float), times) > 0
+        if ground.any() or low.any():
+            tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low)
     if not (slowed and balance):
         res = solve_frames(rob, tg, fps_, keep_going=keep_going, skip=bad)
     t_ik = time.perf_counter()
@@ -232,7 +250,12 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     if balance:
         from retarget.window import balance_pass
 
-        res = balance_pass(rob, tg, fps_, res, keep_going=keep_going, skip=bad)
+        if gait == "dynamic":
+            from retarget.gait import open_double_support
+
+            tg = dataclasses.replace(tg, contact=open_double_support(tg.contact, fps_))
+
+        res = balance_pass(rob, tg, fps_, res, keep_going=keep_going, skip=bad, gait_plan=gait)
         mode = "balance"
     if smooth:
         from retarget.window import solve_windows
@@ -247,6 +270,7 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     summary: dict[str, Any] = {
         "robot": rob.name, "frames": int(len(joints)), "fps": fps_, "mode": mode,
         "retime_factor": round(float(factor), 3), "flight_frames_grounded": int(ground.sum()),
+        "flight_frames_on_low_foot": int(low.any(axis=1).sum()),
         "scale": round(tg.scale, 5), "human_height_m": round(tg.human_height_m, 3),
         "robot_height_m": round(rob.rest.height, 3),
         "seconds": {"load": round(t_load - t0, 4), "per_frame_ik": round(t_ik - t_load, 4),
