@@ -87,10 +87,10 @@ def _best_candidate(model, text: str, args):
     pool = model.generate_batch(text, args.candidates, seed=seed, length_s=args.length, top_k=args.top_k,
                                 temperature=args.temperature, stop=args.stop)
     t1 = time.perf_counter()
-    match = candidate_match(text, pool)
+    match = candidate_match(text, pool, args.checkpoint)
     if match is None:
-        raise ParcoError("--candidates needs HumanML3D-layout (263-value) features to rank with the corpus "
-                         "evaluator; this checkpoint's differ (use --candidates 1)")
+        raise ParcoError(f"--candidates ranks with the corpus evaluator, which knows only the embedded model's corpus; "
+                         f"--checkpoint {args.checkpoint} is another model (use --candidates 1)")
     i = max(range(len(pool)), key=lambda k: (pool[k].duration_s >= MIN_CANDIDATE_S, match[k]))
     timings = {"sample_decode_s": t1 - t0, "rank_s": time.perf_counter() - t1}
     return Generation(pool[i], {}, seed, timings, candidate=i, match=match)

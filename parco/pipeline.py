@@ -94,12 +94,12 @@ def generate(text: str, *, seed: int | None = None, length_s: float | None = Non
              candidates: int = 1):
     """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
     (``cleanup``) unless ``clean_feet=False``.  ``candidates > 1`` samples that many in one batch
-    and returns the one ``select_candidate(..., text=text)`` ranks first (cleaned; needs ``clean_feet``)."""
+    and returns the one ``select_candidate`` ranks first with ``candidate_match`` (cleaned; needs ``clean_feet``)."""
     if candidates > 1:
         if not clean_feet:
             raise BridgeError("candidates > 1 ranks cleaned motions; it needs clean_feet=True")
-        return select_candidate(generate_candidates(text, candidates, seed=seed, length_s=length_s,
-                                                    checkpoint=checkpoint), robot, text=text)[1]
+        pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint)
+        return select_candidate(pool, robot, match=candidate_match(text, pool, checkpoint))[1]
     motion = load_model(checkpoint).generate(text, seed=seed, length_s=length_s)
     return cleanup(motion, robot)[0] if clean_feet else motion
 
@@ -129,11 +129,15 @@ def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: fl
 BALANCE_SLACK_M = 0.03
 
 
-def candidate_match(text: str, motions: list) -> list[float] | None:
+def candidate_match(text: str, motions: list, checkpoint: str | Path | None = None) -> list[float] | None:
     """Text match of each candidate: cosine of the shipped corpus evaluator's text and motion embeddings
-    (``CorpusEvaluator.text_match``); None when the motions' features do not fit it (e.g. a KIT checkpoint)."""
+    (``CorpusEvaluator.text_match``).  None (rank by balance only) for motions of another ``checkpoint``
+    than the embedded model: the evaluator knows only the embedded corpus's vocabulary and motions, so
+    on HumanML3D or KIT samples its score would be out of domain; and None when the features do not fit it."""
     from parco.eval.corpus_evaluator import shipped_evaluator
 
+    if checkpoint is not None:
+        return None
     ev = shipped_evaluator()
     feats = [m.features for m in motions]
     if any(f is None or f.ndim != 2 or f.shape[1] != len(ev.mean) for f in feats):
@@ -286,7 +290,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     def do_cleanup():
         pick = ""
         if candidates > 1:
-            match = candidate_match(text, motion)
+            match = candidate_match(text, motion, checkpoint)
             i, cleaned, rep, scores = select_candidate(motion, robot_spec, match=match)
             motion[i].save(out / "motion_raw.npz")
             result.files["motion_raw"] = out / "motion_raw.npz"

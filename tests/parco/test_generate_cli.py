@@ -108,21 +108,25 @@ def test_long_and_non_english_prompts_are_accepted(ckpt_dir, tmp_path, capsys):
 
 
 def test_candidates_keep_the_best_text_match_of_one_batch(ckpt_dir, tmp_path, capsys):
+    from parco.model_zoo import load_default
     from parco.pipeline import candidate_match
 
     out = tmp_path / "c.npz"
-    rc, stdout, err = _run(capsys, PROMPT, "-o", str(out), "--checkpoint", str(ckpt_dir), "--seed", "4",
-                           "--length", "2", "--candidates", "3", "--stop", "mean")
+    rc, stdout, err = _run(capsys, PROMPT, "-o", str(out), "--seed", "4", "--length", "2", "--candidates", "3",
+                           "--stop", "mean")
     assert rc == 0, err
     assert "candidate" in stdout and "of 3" in stdout and "rank" in err
-    pool = load_checkpoint(ckpt_dir).generate_batch(PROMPT, 3, seed=4, length_s=2.0, stop="mean")
+    pool = load_default().generate_batch(PROMPT, 3, seed=4, length_s=2.0, stop="mean")
     match = candidate_match(PROMPT, pool)
     best = int(np.argmax(match))
     assert f"candidate {best} of 3" in stdout
     np.testing.assert_allclose(HumanMotion.load(out).joints, pool[best].joints, atol=1e-6)
-    for extra in (["--candidates", "0"], ["--candidates", "2", "--greedy"]):
+    # the corpus evaluator only knows the embedded model's corpus: another checkpoint is not ranked by it
+    assert candidate_match(PROMPT, pool, checkpoint=ckpt_dir) is None
+    for extra in (["--candidates", "0"], ["--candidates", "2", "--greedy"], ["--candidates", "2"]):
         rc, _, err = _run(capsys, PROMPT, "-o", str(tmp_path / "bad.npz"), "--checkpoint", str(ckpt_dir), *extra)
         assert rc == 2 and "--candidates" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.npz").exists()
 
 
 def test_clean_prompt_rules():
