@@ -24,11 +24,9 @@ and dual variables are warm-started from the previous frame (``warm_start_init_p
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 import shutil
 import subprocess
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -37,6 +35,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from parco import cbuild
 from retarget import kinematics as kin
 from retarget.errors import RetargetError
 from retarget.robot_model import LoadedRobot
@@ -78,8 +77,7 @@ def jit_cache_dir() -> Path:
     env = os.environ.get(JIT_CACHE_ENV)
     if env:
         return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "parco_bridge" / "ik"
+    return cbuild.cache_root() / "ik"
 
 
 def _compiled_library(name: str, prob: dict) -> Path | None:
@@ -97,7 +95,7 @@ def _compiled_library(name: str, prob: dict) -> Path | None:
     if mode in ("0", "no", "off", "false"):
         JIT_STATUS[name] = "off"
         return None
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    cc = cbuild.find_compiler()
     if cc is None:
         JIT_STATUS[name] = "no C compiler on PATH"
         return None
@@ -107,7 +105,7 @@ def _compiled_library(name: str, prob: dict) -> Path | None:
     for fn in _NLP_FUNCTIONS:
         cg.add(sx.get_function(fn))
     src = cg.dump()
-    key = hashlib.sha256("\n".join([ca.__version__, " ".join(JIT_CFLAGS), src]).encode()).hexdigest()[:24]
+    key = cbuild.source_key(ca.__version__, " ".join(JIT_CFLAGS), src)
     folder = jit_cache_dir()
     lib = folder / f"ik_{key}.so"
     if lib.is_file():
@@ -117,13 +115,7 @@ def _compiled_library(name: str, prob: dict) -> Path | None:
         _compile_in_background(name, cc, src, folder, key)
         return None
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            c_file, so_tmp = Path(tmp) / "parco_ik.c", Path(tmp) / "parco_ik.so"
-            c_file.write_text(src)
-            subprocess.run([cc, *JIT_CFLAGS, str(c_file), "-o", str(so_tmp), "-lm"], check=True,
-                           capture_output=True, timeout=600)
-            os.replace(so_tmp, lib)         # atomic: concurrent processes never see half a file
+        cbuild.compile_library(cc, src, JIT_CFLAGS, lib, ("-lm",), name="parco_ik")
     except (OSError, subprocess.SubprocessError) as exc:
         JIT_STATUS[name] = f"compile failed ({type(exc).__name__})"
         return None
