@@ -67,6 +67,7 @@ int8 steps of fewer than 8 rows (one thread is faster there).
 """
 from __future__ import annotations
 
+import os
 import threading
 import warnings
 import weakref
@@ -77,10 +78,13 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from parco import native
 from parco.transformer import ParCoTransformer
 
 OFFICIAL_EMPTY_CODE = 1  # code id the official evaluation decodes for a length-0 sample
 PRECISIONS = ("fp32", "bf16", "int8")
+BACKENDS = ("native", "torch")
+BACKEND_ENV = "PARCO_SAMPLER_BACKEND"   # "native" (default: where the kernels build) or "torch"
 
 
 @dataclass
@@ -135,7 +139,8 @@ def _ln(norm: torch.nn.LayerNorm):
 class DecodePlan:
     """The weights of one model arranged for one-position KV-cached steps in one precision."""
 
-    def __init__(self, model: ParCoTransformer, precision: str = "fp32", stacked: bool | None = None):
+    def __init__(self, model: ParCoTransformer, precision: str = "fp32", stacked: bool | None = None,
+                 backend: str = "torch"):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if precision == "int8" and model.pos_table.device.type != "cpu":
@@ -157,7 +162,16 @@ class DecodePlan:
         # so a layer runs as one batched matmul per weight and one LayerNorm / GELU / attention call
         # over the (P, rows, d) activations (int8 has no batched fbgemm kernel: per part)
         self.stacked = precision != "int8" if stacked is None else (stacked and precision != "int8")
-        if self.stacked:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.kernels = native.kernels() if backend == "native" else None
+        if backend == "native" and not _native_fits(model, precision, self.stacked, self.kernels):
+            raise ValueError(f"the native backend cannot run this plan ({precision}, stacked={self.stacked}, "
+                             f"kernels: {native.status()}); use backend='torch'")
+        self.backend = backend
+        if self.kernels is not None:
+            self._pack_native(parts, precision)
+        elif self.stacked:
             self._stack(parts, precision)
         else:
             self._build_per_part()
@@ -204,6 +218,36 @@ class DecodePlan:
         P = cfg.n_parts
         self.others = torch.tensor([[q for q in range(P) if q != p] for p in range(P)], device=self.pos.device)
 
+    def _pack_native(self, parts, precision: str) -> None:
+        """The stacked layout's weights packed for the native kernels (``parco.native``): the same
+        (P, in, out) matrices cut into contiguous column blocks; heads stay float32."""
+        cfg = self.cfg
+        wdt = torch.bfloat16 if precision == "bf16" else torch.float32
+
+        def lin(layers, dt=wdt):
+            w = torch.stack([m.weight.detach().t() for m in layers])                     # (P, in, out)
+            return native.pack(w, None if layers[0].bias is None else torch.stack([m.bias.detach() for m in layers]),
+                               dt)
+
+        def ln(norms):
+            return (torch.stack([m.weight.detach().float() for m in norms]).contiguous(),
+                    torch.stack([m.bias.detach().float() for m in norms]).contiguous(), float(norms[0].eps))
+
+        self.n_blocks = []
+        for i in range(cfg.n_layers):
+            bl = [p.blocks[i] for p in parts]
+            self.n_blocks.append((ln([b.ln1 for b in bl]), lin([b.attn.qkv for b in bl]),
+                                  lin([b.attn.proj for b in bl]), ln([b.ln2 for b in bl]),
+                                  lin([b.mlp["fc"] for b in bl]), lin([b.mlp["proj"] for b in bl])))
+        self.n_coord = None
+        if cfg.fuse:
+            self.n_coord = [None] + [(ln([p.coord[str(i)].ln for p in parts]),
+                                      [lin([p.coord[str(i)].fuse[j] for p in parts])
+                                       for j in range(len(parts[0].coord[str(i)].fuse))])
+                                     for i in range(1, cfg.n_layers)]
+        self.n_ln_f = ln([p.ln_f for p in parts])
+        self.n_head = lin([p.head for p in parts], torch.float32)
+
     def new_cache(self, batch: int) -> list[torch.Tensor]:
         """Keys and values per layer: ``(2, P, B, H, block_size, head_dim)`` float32, left
         uninitialised (a step writes positions ``pos..pos+n-1`` before attention reads ``..pos+n-1``)."""
@@ -215,7 +259,7 @@ class DecodePlan:
     def keep(cache: list[torch.Tensor], rows: torch.Tensor) -> None:
         """Keep only the batch rows where ``rows`` (B,) bool is set."""
         for i, kv in enumerate(cache):
-            cache[i] = kv[:, :, rows]
+            cache[i] = kv[:, :, rows].contiguous()   # (the native kernels index it as contiguous)
 
     def step(self, tok: torch.Tensor | None, cond: torch.Tensor | None, cache, pos: int,
              dropout: float = 0.0) -> torch.Tensor:
@@ -292,17 +336,21 @@ class DecodePlan:
         workers = min(getattr(_LOCAL, "workers", 1), P)
         bounds = [round(g * P / workers) for g in range(workers + 1)]
         slices = [slice(bounds[g], bounds[g + 1]) for g in range(workers)]
-        src = self._src_stacked(x, 1, slice(None))
+        if self.kernels is not None:
+            layer, src_of, head = self._layer_native, self._src_native, self._head_native
+        else:
+            layer, src_of, head = self._layer_stacked, self._src_stacked, self._head_stacked
+        src = src_of(x, 1, slice(0, P))
         for i in range(cfg.n_layers):
             outs: list = [None] * workers
 
             def run(g, i=i, x=x, src=src):
                 sl = slices[g]
-                y = self._layer_stacked(i, sl, x[sl] if workers > 1 else x, src, B, n, pos, mask, cache)
+                y = layer(i, sl, x[sl] if workers > 1 else x, src, B, n, pos, mask, cache)
                 if i + 1 < cfg.n_layers:
-                    outs[g] = (y, self._src_stacked(y, i + 1, sl))
+                    outs[g] = (y, src_of(y, i + 1, sl))
                 else:
-                    outs[g] = (self._mm(self._lns(y, self.s_ln_f, sl), self.s_head, sl), None)
+                    outs[g] = (head(y, sl), None)
 
             if workers > 1:
                 futures = [_POOL.submit(run, g) for g in range(1, workers)]
@@ -315,6 +363,9 @@ class DecodePlan:
                 run(0)
                 x, src = outs[0]
         return x.view(P, B, n, -1).transpose(0, 1)
+
+    def _head_stacked(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
+        return self._mm(self._lns(x, self.s_ln_f, sl), self.s_head, sl)
 
     def _layer_stacked(self, i: int, sl: slice, x: torch.Tensor, src, B: int, n: int, pos: int,
                        mask, cache) -> torch.Tensor:
@@ -342,6 +393,37 @@ class DecodePlan:
         x = x + y
         y = self._mm(F.gelu(self._mm(self._lns(x, ln2, sl), fc, sl)), fc2, sl)
         return x + y
+
+    # ----- native kernels: the stacked layout's ops, each one C call over the parts ``sl`` -------
+    def _src_native(self, x: torch.Tensor, layer: int, sl: slice) -> torch.Tensor | None:
+        if self.n_coord is None or layer >= self.cfg.n_layers:
+            return None
+        if self.cfg.fuse_variant == "paper":
+            return x
+        return self.kernels.layernorm(x, *self.n_coord[layer][0], sl.start)
+
+    def _head_native(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
+        k = self.kernels
+        return k.gemm(k.layernorm(x, *self.n_ln_f, sl.start), self.n_head, sl.start)
+
+    def _layer_native(self, i: int, sl: slice, x: torch.Tensor, src, B: int, n: int, pos: int,
+                      mask, cache) -> torch.Tensor:
+        """``_layer_stacked`` in native kernels (bias, GELU and residual fused into the matmuls;
+        attention writes the cache); ``x (Ps, B*n, d)`` contiguous."""
+        cfg, k, p0 = self.cfg, self.kernels, sl.start
+        if i and self.n_coord is not None:
+            norm, fuse = self.n_coord[i]
+            y = k.others(src, p0, x.shape[0])                                  # (Ps, M, (P-1) d)
+            for f in fuse[:-1]:
+                y = k.gemm(y, f, p0, gelu=True)
+            if cfg.fuse_variant == "paper":
+                x = k.layernorm(k.gemm(y, fuse[-1], p0, gelu=True, res=x, alpha=cfg.alpha), *norm, p0)
+            else:
+                x = k.gemm(y, fuse[-1], p0, gelu=True, res=src[sl], alpha=cfg.alpha)
+        ln1, qkv, proj, ln2, fc, fc2 = self.n_blocks[i]
+        h = k.gemm(k.layernorm(x, *ln1, p0), qkv, p0)                          # (Ps, M, 3d)
+        x = k.gemm(k.attend(h, cache[i], p0, B, n, pos), proj, p0, res=x)
+        return k.gemm(k.gemm(k.layernorm(x, *ln2, p0), fc, p0, gelu=True), fc2, p0, res=x)
 
     def _coord_input(self, x: torch.Tensor, layer: int, p: int) -> torch.Tensor | None:
         """What part p contributes to the coordination before ``layer``: its normalised stream
@@ -451,15 +533,40 @@ def per_part_layout():
         _LAYOUT.stacked = before
 
 
-def decode_plan(model: ParCoTransformer, precision: str = "fp32") -> DecodePlan:
-    """The cached plan of ``model`` in ``precision`` (rebuilt when a parameter changed)."""
+def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels) -> bool:
+    """Whether the native kernels can run a plan: stacked fp32 / bf16 (on a CPU with AVX512-BF16),
+    float32 weights on the CPU, even widths (bf16 pairs)."""
+    return (kernels is not None and stacked and precision in ("fp32", "bf16")
+            and (precision == "fp32" or kernels.has_bf16) and model.pos_table.device.type == "cpu"
+            and all(p.dtype == torch.float32 for p in model.parameters()) and model.cfg.d_model % 2 == 0)
+
+
+def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> str:
+    """The backend a plan of ``model`` in ``precision`` uses: ``backend`` (default ``$PARCO_SAMPLER_BACKEND``,
+    else ``"native"``), or ``"torch"`` where the native kernels cannot run it (no compiler, no AVX-512,
+    int8, per-part layout, not on the CPU; ``parco.native.status()`` says why)."""
+    want = backend if backend is not None else (os.environ.get(BACKEND_ENV, "").strip().lower() or "native")
+    if want not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {want!r} (argument or ${BACKEND_ENV})")
+    if want == "torch" or precision not in ("fp32", "bf16") or model.pos_table.device.type != "cpu":
+        return "torch"   # (no kernel build for a plan they could not run)
+    stacked = getattr(_LAYOUT, "stacked", True)
+    return "native" if _native_fits(model, precision, stacked, native.kernels()) else "torch"
+
+
+def decode_plan(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> DecodePlan:
+    """The cached plan of ``model`` in ``precision`` (rebuilt when a parameter changed) on ``backend``
+    (see ``resolve_backend``)."""
     plans = _PLANS.setdefault(model, {})
     sig = _signature(model)
     stacked = getattr(_LAYOUT, "stacked", True)
-    entry = plans.get((precision, stacked))
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    backend = resolve_backend(model, precision, backend)
+    entry = plans.get((precision, stacked, backend))
     if entry is None or entry[0] != sig:
         with torch.no_grad():
-            plans[(precision, stacked)] = entry = (sig, DecodePlan(model, precision, stacked))
+            plans[(precision, stacked, backend)] = entry = (sig, DecodePlan(model, precision, stacked, backend))
     return entry[1]
 
 
@@ -484,7 +591,7 @@ def _choose(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: 
 def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, top_k: int | None = None,
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
-           draft: str | None = None, draft_tokens: int = 8) -> SampleResult:
+           draft: str | None = None, draft_tokens: int = 8, backend: str | None = None) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -494,6 +601,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     ``draft``: greedy only, eval mode: a cheaper precision (``"int8"`` or ``"bf16"``) proposes up
     to ``draft_tokens`` tokens, one ``precision`` pass over all of them verifies (see the module
     doc); the tokens are those of plain greedy sampling in ``precision``.
+    ``backend``: ``"native"`` (default where the kernels build) or ``"torch"`` (see ``resolve_backend``).
     """
     cfg = model.cfg
     if cond.ndim != 2 or cond.shape[1] != cfg.cond_dim:
@@ -508,14 +616,15 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     with parallel:
         if draft is not None:
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
-                                      return_logits, greedy)
+                                      return_logits, greedy, backend)
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision)
+                       return_logits, precision, backend)
 
 
-def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision):
+def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
+            backend=None):
     cfg = model.cfg
-    plan = decode_plan(model, precision)
+    plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
     cache = plan.new_cache(B)
@@ -549,7 +658,8 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
 
 
 def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: str, draft: str, draft_tokens: int,
-                       max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool) -> SampleResult:
+                       max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool,
+                       backend: str | None = None) -> SampleResult:
     """Greedy decoding verified in ``precision`` with proposals from the ``draft`` precision.
 
     Invariant at the top of a round: token k of every running row is decided, and both caches
@@ -568,7 +678,7 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         raise ValueError(f"draft must be a precision of {PRECISIONS} other than {precision!r}, got {draft!r}")
     if draft_tokens < 1:
         raise ValueError(f"draft_tokens must be >= 1, got {draft_tokens}")
-    verify, propose = decode_plan(model, precision), decode_plan(model, draft)
+    verify, propose = decode_plan(model, precision, backend), decode_plan(model, draft, backend)
     B, P, dev, end = cond.shape[0], cfg.n_parts, cond.device, cfg.end_id
     cache_v, cache_d = verify.new_cache(B), propose.new_cache(B)
     lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
@@ -624,5 +734,5 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
 
 
-__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "per_part_layout", "PRECISIONS",
-           "OFFICIAL_EMPTY_CODE"]
+__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "PRECISIONS",
+           "BACKENDS", "BACKEND_ENV", "OFFICIAL_EMPTY_CODE"]

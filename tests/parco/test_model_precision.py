@@ -11,9 +11,10 @@ from __future__ import annotations
 import pytest
 import torch
 
+from parco import native
 from parco.config import TransformerConfig
 from parco.model_zoo import load_default
-from parco.sampling import decode_plan, sample
+from parco.sampling import decode_plan, resolve_backend, sample
 from parco.transformer import ParCoTransformer
 
 PROMPTS = ["a person waves with the right hand", "a person walks forward and turns left", "someone jumps",
@@ -30,26 +31,44 @@ def trained():
     torch.set_num_threads(n)
 
 
-@pytest.mark.parametrize("draft", ["int8", "bf16"])
-def test_draft_decoding_keeps_the_greedy_tokens_of_the_trained_model(trained, draft):
+def need(backend, model, precision="fp32"):
+    if backend == "native" and resolve_backend(model, precision, "native") != "native":
+        pytest.skip(f"native decode kernels unavailable: {native.status()}")
+
+
+@pytest.mark.parametrize("draft, backend", [("int8", "torch"), ("bf16", "torch"), ("bf16", "native")])
+def test_draft_decoding_keeps_the_greedy_tokens_of_the_trained_model(trained, draft, backend):
+    """Against the torch fp32 greedy tokens, whatever backend drafts and verifies."""
     model, cond = trained
-    ref = sample(model, cond)
+    need(backend, model, draft)
+    ref = sample(model, cond, backend="torch")
     assert len(set(ref.lengths.tolist())) > 1                      # the model stops on its own
-    got = sample(model, cond, draft=draft)
+    got = sample(model, cond, draft=draft, backend=backend)
     assert torch.equal(got.tokens, ref.tokens) and torch.equal(got.lengths, ref.lengths)
     for b in range(len(PROMPTS)):                                 # B = 1, the benchmark's case
-        one = sample(model, cond[b:b + 1], draft=draft)
+        one = sample(model, cond[b:b + 1], draft=draft, backend=backend)
         assert torch.equal(one.tokens[0], ref.tokens[b, :, :int(ref.lengths[b])])
 
 
-@pytest.mark.parametrize("precision, margin", [("bf16", 0.25), ("int8", 0.25)])
-def test_reduced_precision_keeps_every_greedy_decision_that_is_not_a_near_tie(trained, precision, margin):
+def test_native_fp32_gives_the_torch_greedy_tokens_of_the_trained_model(trained):
+    model, cond = trained
+    need("native", model)
+    ref = sample(model, cond, backend="torch", return_logits=True)
+    got = sample(model, cond, backend="native", return_logits=True)
+    assert torch.equal(got.tokens, ref.tokens) and torch.equal(got.lengths, ref.lengths)
+    torch.testing.assert_close(got.logits, ref.logits, atol=1e-5 * float(ref.logits.abs().max()), rtol=1e-5)
+
+
+@pytest.mark.parametrize("precision, margin, backend", [("bf16", 0.25, "torch"), ("int8", 0.25, "torch"),
+                                                        ("bf16", 0.25, "native")])
+def test_reduced_precision_keeps_every_greedy_decision_that_is_not_a_near_tie(trained, precision, margin, backend):
     """Teacher-forced on the fp32 greedy sequence (50 steps, End masked): wherever the fp32
     top-2 logit margin is at least ``margin``, the reduced-precision argmax is the same."""
     model, cond = trained
+    need(backend, model, precision)
     end = model.cfg.end_id
-    ref = sample(model, cond, max_tokens=50, min_tokens=50, return_logits=True)
-    plan = decode_plan(model, precision)
+    ref = sample(model, cond, max_tokens=50, min_tokens=50, return_logits=True, backend="torch")
+    plan = decode_plan(model, precision, backend)
     cache = plan.new_cache(cond.shape[0])
     with torch.no_grad():
         got = torch.cat([plan.step(None, cond, cache, 0)] +
@@ -62,9 +81,11 @@ def test_reduced_precision_keeps_every_greedy_decision_that_is_not_a_near_tie(tr
     assert torch.equal(got.argmax(-1)[clear], fp32.argmax(-1)[clear])
 
 
-def test_part_parallel_threads_give_the_single_thread_results():
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_part_parallel_threads_give_the_single_thread_results(backend):
     torch.manual_seed(4)
     model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
+    need(backend, model, "bf16")
     with torch.no_grad():
         for p in model.parameters():
             if p.ndim >= 2:
@@ -75,9 +96,11 @@ def test_part_parallel_threads_give_the_single_thread_results():
         results = {}
         for threads in (1, 2, 3):
             torch.set_num_threads(threads)
-            results[threads] = [sample(model, cond, return_logits=True),
-                                sample(model, cond, return_logits=True, draft="int8"),
-                                sample(model, cond, greedy=False, generator=torch.Generator().manual_seed(3))]
+            results[threads] = [sample(model, cond, return_logits=True, backend=backend),
+                                sample(model, cond, return_logits=True, draft="int8", backend=backend),
+                                sample(model, cond, return_logits=True, draft="bf16", backend=backend),
+                                sample(model, cond, greedy=False, generator=torch.Generator().manual_seed(3),
+                                       backend=backend)]
             assert torch.get_num_threads() == threads              # restored after sampling
         for threads in (2, 3):
             for a, b in zip(results[1], results[threads]):

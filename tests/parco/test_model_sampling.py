@@ -5,10 +5,18 @@ import pytest
 import torch
 
 from parco.config import TransformerConfig
-from parco.sampling import OFFICIAL_EMPTY_CODE, decode_plan, per_part_layout, sample
+from parco import native
+from parco.sampling import OFFICIAL_EMPTY_CODE, decode_plan, per_part_layout, resolve_backend, sample
 from parco.transformer import ParCoTransformer
 
 COND = 8
+BACKENDS = ["torch", "native"]   # native: the C kernels of parco.native (skipped where they do not build)
+
+
+def need(backend, model, precision="fp32"):
+    """Skip a native case where the kernels cannot run (no compiler, no AVX-512 / AVX512-BF16)."""
+    if backend == "native" and resolve_backend(model, precision, "native") != "native":
+        pytest.skip(f"native decode kernels unavailable: {native.status()}")
 
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -48,21 +56,26 @@ def reference(model, cond, max_tokens=50, mask_end=False):
     return out
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("B", [1, 8])
-def test_kv_sampler_equals_full_recompute(B):
+def test_kv_sampler_equals_full_recompute(B, backend):
     torch.manual_seed(B)
     model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()  # official init
+    need(backend, model)
     cond = torch.randn(B, COND, generator=torch.Generator().manual_seed(B))
-    res = sample(model, cond, max_tokens=50, min_tokens=50, return_logits=True)
+    res = sample(model, cond, max_tokens=50, min_tokens=50, return_logits=True, backend=backend)
+    assert decode_plan(model, backend=backend).backend == backend
     assert res.tokens.shape == (B, 6, 50) and torch.all(res.lengths == 50)
     for b, (tokens, logits) in enumerate(reference(model, cond, mask_end=True)):
         assert torch.equal(res.tokens[b], tokens)
         torch.testing.assert_close(res.logits[b], logits, atol=1e-5, rtol=1e-5)
 
 
-def test_stop_rule_cuts_all_parts_at_the_first_end_in_any_part(model):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_stop_rule_cuts_all_parts_at_the_first_end_in_any_part(model, backend):
+    need(backend, model)
     cond = torch.randn(8, COND, generator=torch.Generator().manual_seed(11))
-    res = sample(model, cond)
+    res = sample(model, cond, backend=backend)
     ref = reference(model, cond)
     lengths = [t.shape[1] for t, _ in ref]
     assert res.lengths.tolist() == lengths and len(set(lengths)) > 1
@@ -74,11 +87,13 @@ def test_stop_rule_cuts_all_parts_at_the_first_end_in_any_part(model):
         assert not torch.any(res.tokens[b, :, :n] >= model.cfg.end_id)
 
 
-def test_greedy_batch_of_three_equals_three_single_runs(model):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_greedy_batch_of_three_equals_three_single_runs(model, backend):
+    need(backend, model)
     cond = torch.randn(3, COND, generator=torch.Generator().manual_seed(5))
-    batch = sample(model, cond)
+    batch = sample(model, cond, backend=backend)
     for b in range(3):
-        one = sample(model, cond[b:b + 1])
+        one = sample(model, cond[b:b + 1], backend=backend)
         n = int(one.lengths[0])
         assert int(batch.lengths[b]) == n
         assert torch.equal(batch.tokens[b, :, :n], one.tokens[0])
@@ -116,29 +131,33 @@ def test_categorical_modes(model):
         sample(model, cond, max_tokens=51)
 
 
-@pytest.mark.parametrize("precision", ["bf16", "int8"])
-def test_reduced_precision_modes_leave_the_model_alone_and_stay_close(precision):
+@pytest.mark.parametrize("precision, backend", [("bf16", "torch"), ("int8", "torch"), ("bf16", "native")])
+def test_reduced_precision_modes_leave_the_model_alone_and_stay_close(precision, backend):
     torch.manual_seed(3)
     model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()  # official init
+    need(backend, model, precision)
     cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(9))
-    plan = decode_plan(model, precision)
+    plan = decode_plan(model, precision, backend)
+    assert plan.backend == backend and plan.precision == precision
     assert model.parts["Root"].blocks[0].attn.qkv.weight.dtype == torch.float32
-    res = sample(model, cond, max_tokens=5, min_tokens=5, precision=precision, return_logits=True)
-    ref = sample(model, cond, max_tokens=5, min_tokens=5, return_logits=True)
+    res = sample(model, cond, max_tokens=5, min_tokens=5, precision=precision, return_logits=True, backend=backend)
+    ref = sample(model, cond, max_tokens=5, min_tokens=5, return_logits=True, backend="torch")
     assert res.tokens.shape == (2, 6, 5) and res.logits.dtype == torch.float32
     assert float((res.logits[:, :, 0] - ref.logits[:, :, 0]).abs().max()) < 0.05 * float(ref.logits.abs().max())
-    assert decode_plan(model, precision) is plan                       # cached while the weights are unchanged
+    assert decode_plan(model, precision, backend) is plan              # cached while the weights are unchanged
 
 
-def test_plan_is_rebuilt_when_weights_change():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_plan_is_rebuilt_when_weights_change(backend):
     m = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()
+    need(backend, m)
     cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(2))
-    before = sample(m, cond, max_tokens=4, min_tokens=4, return_logits=True).logits
-    plan = decode_plan(m)
+    before = sample(m, cond, max_tokens=4, min_tokens=4, return_logits=True, backend=backend).logits
+    plan = decode_plan(m, backend=backend)
     with torch.no_grad():
         m.parts["L_Arm"].head.weight.mul_(3.0)                       # in place, like an optimiser step
-    after = sample(m, cond, max_tokens=4, min_tokens=4, return_logits=True).logits
-    assert decode_plan(m) is not plan
+    after = sample(m, cond, max_tokens=4, min_tokens=4, return_logits=True, backend=backend).logits
+    assert decode_plan(m, backend=backend) is not plan
     assert not torch.allclose(before[:, 5], after[:, 5])
     with torch.no_grad():
         torch.testing.assert_close(after[:, :, 0], m(torch.zeros(2, 6, 0, dtype=torch.long), cond)[:, :, 0])
@@ -146,12 +165,16 @@ def test_plan_is_rebuilt_when_weights_change():
         sample(m, cond, precision="fp8")
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("draft", ["int8", "bf16"])
 @pytest.mark.parametrize("B, draft_tokens, min_tokens", [(1, 8, 0), (8, 4, 0), (3, 8, 50), (5, 1, 7)])
-def test_draft_decoding_gives_the_tokens_and_logits_of_plain_greedy(model, draft, B, draft_tokens, min_tokens):
+def test_draft_decoding_gives_the_tokens_and_logits_of_plain_greedy(model, draft, B, draft_tokens, min_tokens,
+                                                                     backend):
+    need(backend, model, draft if draft != "int8" else "fp32")
     cond = torch.randn(B, COND, generator=torch.Generator().manual_seed(20 + B))
-    ref = sample(model, cond, min_tokens=min_tokens, return_logits=True)
-    got = sample(model, cond, min_tokens=min_tokens, return_logits=True, draft=draft, draft_tokens=draft_tokens)
+    ref = sample(model, cond, min_tokens=min_tokens, return_logits=True, backend=backend)
+    got = sample(model, cond, min_tokens=min_tokens, return_logits=True, draft=draft, draft_tokens=draft_tokens,
+                 backend=backend)
     assert torch.equal(got.tokens, ref.tokens) and torch.equal(got.lengths, ref.lengths)
     # verified in fp32 over several positions at once (M = draft_tokens rows per matmul instead of 1):
     # the same logits up to float32 rounding, 1e-5 of this sharp model's logit scale
@@ -173,16 +196,20 @@ def test_draft_decoding_rejects_what_it_cannot_do(model):
         model.eval()
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_stacked_plan_equals_the_per_part_plan(model, precision):
-    """The stacked layout (one batched op per layer for all parts) gives the per-part layout's
-    greedy tokens, lengths (samples leave the batch at varied steps) and logits."""
+@pytest.mark.parametrize("precision, backend", [("fp32", "torch"), ("bf16", "torch"), ("fp32", "native")])
+def test_stacked_plan_equals_the_per_part_plan(model, precision, backend):
+    """The stacked layout (one batched op per layer for all parts; torch ops or the native kernels)
+    gives the per-part layout's greedy tokens, lengths (samples leave the batch at varied steps) and
+    logits. (Native bf16 keeps float32 matmul outputs where torch rounds them to bfloat16, so its
+    tokens are not torch bf16's: it is checked against fp32 above and in test_native.)"""
+    need(backend, model, precision)
     cond = torch.randn(5, COND, generator=torch.Generator().manual_seed(7))
-    stacked = sample(model, cond, precision=precision, return_logits=True)
+    stacked = sample(model, cond, precision=precision, return_logits=True, backend=backend)
     with per_part_layout():
-        assert not decode_plan(model, precision).stacked
-        per_part = sample(model, cond, precision=precision, return_logits=True)
-    assert decode_plan(model, precision).stacked
+        assert not decode_plan(model, precision, backend).stacked
+        assert decode_plan(model, precision, backend).backend == "torch"    # (native is stacked only)
+        per_part = sample(model, cond, precision=precision, return_logits=True, backend=backend)
+    assert decode_plan(model, precision, backend).stacked
     assert len(set(stacked.lengths.tolist())) > 1
     assert torch.equal(stacked.tokens, per_part.tokens) and torch.equal(stacked.lengths, per_part.lengths)
     # float32 rounding of a different summation order, relative to the logit scale (|logit| up to ~6
@@ -192,11 +219,14 @@ def test_stacked_plan_equals_the_per_part_plan(model, precision):
     torch.testing.assert_close(stacked.logits, per_part.logits, atol=tol, rtol=0)
 
 
-def test_stacked_plan_builds_its_per_part_fallback_only_for_dropout_steps(model):
+@pytest.mark.parametrize("precision, backend", [("bf16", "torch"), ("fp32", "native")])
+def test_stacked_plan_builds_its_per_part_fallback_only_for_dropout_steps(model, precision, backend):
     """A stacked plan holds no per-part weight copies until a step with dropout needs them; that
-    step (dropout ~0 here) gives the stacked step's logits."""
-    plan = decode_plan(model, "bf16")
-    assert plan.stacked and not plan._per_part_built
+    step (dropout ~0 here, torch ops per part) gives the stacked step's logits. (Native bf16 keeps
+    float32 matmul outputs, torch bf16 rounds them: not comparable at this tolerance.)"""
+    need(backend, model, precision)
+    plan = decode_plan(model, precision, backend)
+    assert plan.stacked and not plan._per_part_built and plan.backend == backend
     cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(3))
     tok = torch.randint(0, 10, (2, model.cfg.n_parts, 1), generator=torch.Generator().manual_seed(4))
     outs = []
@@ -206,4 +236,5 @@ def test_stacked_plan_builds_its_per_part_fallback_only_for_dropout_steps(model)
         outs.append(plan.step(tok, None, cache, 1, dropout=dropout))
     assert plan._per_part_built
     scale = float(outs[0].abs().max())
-    torch.testing.assert_close(outs[1], outs[0], atol=2e-3 * scale, rtol=0)   # bf16 outputs, other order
+    tol = 2e-3 * scale if precision == "bf16" else 1e-5 * scale     # bf16 outputs / float32 rounding, other order
+    torch.testing.assert_close(outs[1], outs[0], atol=tol, rtol=0)

@@ -1,0 +1,214 @@
+"""Native decode kernels for ``parco.sampling`` (the C source is ``parco/native_decode.c``).
+
+At first use the source is compiled by gcc (``-O3 -march=native``, AVX-512; bf16 kernels where the
+CPU has AVX512-BF16) into ``$XDG_CACHE_HOME/parco_bridge/native/decode_<key>.so`` (``key``: a
+hash of source, flags, compiler version and CPU flags; ``parco.cbuild`` builds it atomically)
+and loaded with ctypes; later processes load the cached file. Without a compiler, on another
+CPU, or when gcc fails, one warning names the reason and the sampler keeps its torch path;
+``status()`` says which. ``PARCO_NATIVE=0`` never builds (torch path); ``PARCO_NATIVE_CACHE``
+moves the cache folder.
+
+The kernels (one call = one slice of parts on the calling thread; ctypes releases the GIL):
+batched GEMV / small GEMM over packed per-part weights in fp32 or bf16 with a fused epilogue
+(bias, exact GELU, scaled residual), LayerNorm with per-part affine, the coordination input
+(concatenated other parts) and causal attention over the KV cache that also writes the new
+keys and values. See the C file for the packed layouts.
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import platform
+import subprocess
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from parco import cbuild
+
+NATIVE_ENV = "PARCO_NATIVE"              # "0" (or off/no/false): never build, use the torch path
+NATIVE_CACHE_ENV = "PARCO_NATIVE_CACHE"  # cache folder (default $XDG_CACHE_HOME/parco_bridge/native)
+CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-Wl,--no-undefined")
+LIBS = ("-lmvec", "-lm")                 # glibc's vector erff / expf (GELU, softmax)
+SOURCE = Path(__file__).with_name("native_decode.c")
+ABI = 4                                  # parco_abi() of a source this module can drive
+NB = 64                                  # column block of the packed weights (as in the C file)
+
+_log = logging.getLogger(__name__)
+_LOCK = threading.Lock()
+_STATE: dict = {}                        # "kernels": Kernels | None, "status": str
+
+
+def cache_dir() -> Path:
+    env = os.environ.get(NATIVE_CACHE_ENV)
+    return Path(env) if env else cbuild.cache_root() / "native"
+
+
+def _cpu_id() -> str:
+    """The CPU's model and feature flags (``-march=native`` builds for exactly these)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = [ln for ln in f if ln.startswith(("model name", "flags"))]
+        return "".join(sorted(set(lines)))
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+
+
+def _compiler_id(cc: str) -> str:
+    try:
+        return subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout.split("\n")[0]
+    except (OSError, subprocess.SubprocessError):
+        return cc
+
+
+def _build() -> tuple["Kernels | None", str]:
+    if os.environ.get(NATIVE_ENV, "").strip().lower() in ("0", "no", "off", "false"):
+        return None, f"off ({NATIVE_ENV}=0)"
+    if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
+        return None, f"not built on {platform.system()} {platform.machine()} (x86-64 Linux only)"
+    cc = cbuild.find_compiler()
+    if cc is None:
+        return None, "no C compiler on PATH (set CC or install gcc)"
+    src = SOURCE.read_text()
+    key = cbuild.source_key(src, " ".join(CFLAGS + LIBS), _compiler_id(cc), _cpu_id())
+    lib = cache_dir() / f"decode_{key}.so"
+    how = "cached"
+    if not lib.is_file():
+        _log.info("parco: compiling the native decode kernels once into %s", lib)
+        try:
+            cbuild.compile_library(cc, src, CFLAGS, lib, LIBS, name="parco_decode")
+        except subprocess.CalledProcessError as exc:
+            err = (exc.stderr or b"").decode(errors="replace").strip().splitlines()
+            first = next((ln for ln in err if "error" in ln), err[0] if err else f"exit {exc.returncode}")
+            return None, f"compile failed ({first.strip()[:160]})"
+        except (OSError, subprocess.SubprocessError) as exc:
+            return None, f"compile failed ({type(exc).__name__}: {exc})"
+        how = "compiled"
+    try:
+        kernels = Kernels(ctypes.CDLL(str(lib)))
+    except (OSError, AttributeError) as exc:
+        return None, f"load failed ({exc})"
+    if kernels.abi != ABI:
+        return None, f"library ABI {kernels.abi} != {ABI}"
+    return kernels, f"{how} ({lib.name}{', bf16' if kernels.has_bf16 else ', no AVX512-BF16'})"
+
+
+def kernels() -> "Kernels | None":
+    """The loaded kernels (built at the first call of the process), or None (see ``status()``)."""
+    with _LOCK:
+        if "status" not in _STATE:
+            k, why = _build()
+            _STATE.update(kernels=k, status=why)
+            if k is None and not why.startswith("off"):
+                _log.warning("parco: native decode kernels unavailable, %s; sampling uses the torch path", why)
+        return _STATE["kernels"]
+
+
+def status() -> str:
+    """How the kernels were obtained ("compiled ...", "cached ...") or why there are none."""
+    kernels()
+    return _STATE["status"]
+
+
+def _reset_for_tests() -> None:
+    with _LOCK:
+        _STATE.clear()
+
+
+# ----- packed weights -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Packed:
+    """The (P, K, N) weights of one linear layer of every part, packed for the kernels."""
+    w: torch.Tensor              # (P, stride) float32 or bfloat16 (see native_decode.c)
+    bias: torch.Tensor | None    # (P, N) float32
+    K: int
+    N: int
+
+    @property
+    def stride(self) -> int:
+        return self.w.shape[1]
+
+
+def pack(w: torch.Tensor, bias: torch.Tensor | None, dtype: torch.dtype) -> Packed:
+    """``w (P, K, N)`` (``y = x @ w[p] + bias[p]``) in float32 or bfloat16 column blocks."""
+    P, K, N = w.shape
+    nb = -(-N // NB)
+    wp = F.pad(w.float(), (0, nb * NB - N)).to(dtype)
+    if dtype == torch.bfloat16:
+        if K % 2:
+            raise ValueError(f"bf16 packing needs an even input width, got {K}")
+        blocks = wp.view(P, K // 2, 2, nb, NB).permute(0, 3, 1, 4, 2)        # (P, nb, K/2, NB, 2)
+    else:
+        blocks = wp.view(P, K, nb, NB).permute(0, 2, 1, 3)                    # (P, nb, K, NB)
+    b = None if bias is None else bias.detach().float().reshape(P, N).contiguous()
+    return Packed(blocks.contiguous().reshape(P, -1), b, K, N)
+
+
+_F, _I, _L, _P = ctypes.c_float, ctypes.c_int, ctypes.c_long, ctypes.c_void_p
+
+
+class Kernels:
+    """Typed entry points of the library; tensors are float32, contiguous, on the CPU."""
+
+    def __init__(self, lib: ctypes.CDLL):
+        self.lib = lib
+        for name, args, res in [
+            ("parco_abi", [], _I), ("parco_has_bf16", [], _I),
+            ("parco_gemm_f32", [_I, _I, _I, _I, _P, _P, _L, _P, _I, _P, _F, _P], None),
+            ("parco_gemm_bf16", [_I, _I, _I, _I, _P, _P, _L, _P, _I, _P, _F, _P], _I),
+            ("parco_layernorm", [_I, _I, _I, _P, _P, _P, _F, _P], None),
+            ("parco_others", [_I, _I, _I, _I, _I, _P, _P], None),
+            ("parco_attend", [_I, _I, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P], None),
+        ]:
+            fn = getattr(lib, name)
+            fn.argtypes, fn.restype = args, res
+        self.abi = lib.parco_abi()
+        self.has_bf16 = bool(lib.parco_has_bf16())
+
+    def gemm(self, x: torch.Tensor, lin: Packed, p0: int, gelu: bool = False, res: torch.Tensor | None = None,
+             alpha: float = 1.0) -> torch.Tensor:
+        """``x (Ps, M, K)`` of parts ``p0 .. p0+Ps-1`` -> ``(Ps, M, N)``: epilogue(x @ W + b)."""
+        Ps, M, K = x.shape
+        y = torch.empty(Ps, M, lin.N)
+        es = lin.w.element_size()
+        w = lin.w.data_ptr() + p0 * lin.stride * es
+        b = None if lin.bias is None else lin.bias.data_ptr() + p0 * lin.N * 4
+        r = None if res is None else res.data_ptr()
+        if lin.w.dtype == torch.bfloat16:
+            if self.lib.parco_gemm_bf16(Ps, M, K, lin.N, x.data_ptr(), w, lin.stride, b, int(gelu), r, alpha,
+                                        y.data_ptr()):
+                raise MemoryError("native bf16 gemm: no memory for the activation buffer")
+        else:
+            self.lib.parco_gemm_f32(Ps, M, K, lin.N, x.data_ptr(), w, lin.stride, b, int(gelu), r, alpha,
+                                    y.data_ptr())
+        return y
+
+    def layernorm(self, x: torch.Tensor, g: torch.Tensor, b: torch.Tensor, eps: float, p0: int) -> torch.Tensor:
+        """``x (Ps, M, D)``; ``g, b (P, D)`` of all parts (rows ``p0..`` are used)."""
+        Ps, M, D = x.shape
+        y = torch.empty_like(x)
+        self.lib.parco_layernorm(Ps, M, D, x.data_ptr(), g.data_ptr() + p0 * D * 4, b.data_ptr() + p0 * D * 4,
+                                 eps, y.data_ptr())
+        return y
+
+    def others(self, src: torch.Tensor, p0: int, Ps: int) -> torch.Tensor:
+        """``src (P, M, D)`` -> ``(Ps, M, (P-1) D)``: per part the other parts' rows, canonical order."""
+        P, M, D = src.shape
+        out = torch.empty(Ps, M, (P - 1) * D)
+        self.lib.parco_others(P, p0, Ps, M, D, src.data_ptr(), out.data_ptr())
+        return out
+
+    def attend(self, qkv: torch.Tensor, kv: torch.Tensor, p0: int, B: int, n: int, pos: int) -> torch.Tensor:
+        """``qkv (Ps, B*n, 3d)`` at positions ``pos..pos+n-1``; ``kv (2, P, B, H, T, hd)`` (written)."""
+        Ps = qkv.shape[0]
+        _, P, _, H, T, hd = kv.shape
+        out = torch.empty(Ps, B * n, H * hd)
+        self.lib.parco_attend(P, p0, Ps, B, n, H, hd, T, pos, qkv.data_ptr(), kv.data_ptr(), out.data_ptr())
+        return out
+
+
+__all__ = ["kernels", "status", "pack", "Packed", "Kernels", "NATIVE_ENV", "NATIVE_CACHE_ENV"]

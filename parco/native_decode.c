@@ -1,0 +1,279 @@
+/* Decode-step kernels for parco.sampling's native backend (compiled at first use by parco.native).
+ *
+ * Every kernel works on a slice of Ps parts at once; activations are float32, row-major
+ * (Ps, M, features), M = rows (batch x new positions). One call runs on the calling thread;
+ * parco.sampling splits the parts over its Python threads (ctypes releases the GIL).
+ *
+ * Packed weights (parco.native.pack_*): for every part the (in K, out N) matrix is cut into
+ * column blocks of NB = 64 (N padded with zero columns to a multiple of 64); block c holds
+ *   fp32: K rows of 64 floats              (w[k][64c + j] at k*64 + j)
+ *   bf16: K/2 rows of 64 pairs (k, k+1)    (w[k][64c + j] at (k/2)*128 + 2j + k%2)
+ * so a column block streams from memory as one contiguous run, and the bf16 pairs are the
+ * operand layout of vdpbf16ps (two products per lane, float32 accumulation).
+ *
+ * gemm epilogue, per output value: v = acc + bias; if gelu: v = gelu(v) (exact, erf);
+ * if res: v = res + alpha * v.
+ */
+#include <immintrin.h>
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#ifndef __AVX512F__
+#error "parco native decode kernels need AVX-512 (the torch path is used instead)"
+#endif
+
+#define NB 64
+#define MR_MAX 6
+
+__m512 _ZGVeN16v_erff(__m512);   /* glibc libmvec: erff on 16 lanes */
+__m512 _ZGVeN16v_expf(__m512);   /* glibc libmvec: expf on 16 lanes */
+
+int parco_abi(void) { return 4; }
+
+int parco_has_bf16(void) {
+#ifdef __AVX512BF16__
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+typedef struct {
+    const float *bias;   /* (N,) of this part or NULL */
+    const float *res;    /* rows of the residual (stride ldy) or NULL */
+    float alpha;
+    int gelu;
+} epilogue;
+
+static inline __m512 gelu16(__m512 v) {
+    __m512 e = _ZGVeN16v_erff(_mm512_mul_ps(v, _mm512_set1_ps(0.70710678118654752f)));
+    return _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5f), v), _mm512_add_ps(_mm512_set1_ps(1.0f), e));
+}
+
+/* A tile is MR rows x S column blocks (4 vectors of 16 each): MR * S * 4 <= 24 accumulators. Few
+ * rows run several blocks at once: S separate sequential streams keep more memory requests in
+ * flight than one (measured on 2 Xeon cores: one row, 6 streams ~1.5x the bandwidth of 1). */
+#define S_MAX 6
+static const int S_OF_MR[MR_MAX + 1] = {0, 6, 3, 2, 1, 1, 1};
+
+static inline __attribute__((always_inline)) void store_block(int MR, __m512 acc[MR_MAX][S_MAX][4], int s,
+        float *y, long ldy, int c0, int N, const epilogue *ep) {
+    for (int v = 0; v < 4; v++) {
+        int left = N - c0 - 16 * v;
+        if (left <= 0) break;
+        __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1);
+        __m512 b = ep->bias ? _mm512_maskz_loadu_ps(m, ep->bias + c0 + 16 * v) : _mm512_setzero_ps();
+        for (int r = 0; r < MR; r++) {
+            __m512 a = _mm512_add_ps(acc[r][s][v], b);
+            if (ep->gelu) a = gelu16(a);
+            if (ep->res) a = _mm512_fmadd_ps(_mm512_set1_ps(ep->alpha), a,
+                                             _mm512_maskz_loadu_ps(m, ep->res + r * ldy + c0 + 16 * v));
+            _mm512_mask_storeu_ps(y + r * ldy + c0 + 16 * v, m, a);
+        }
+    }
+}
+
+/* ---- fp32 ------------------------------------------------------------------------------ */
+static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K, const float *x, long ldx,
+        const float *w, float *y, long ldy, int c0, int N, const epilogue *ep) {
+    __m512 acc[MR_MAX][S_MAX][4];
+    for (int r = 0; r < MR; r++)
+        for (int s = 0; s < S; s++)
+            for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_ps();
+    for (int k = 0; k < K; k++)
+        for (int s = 0; s < S; s++) {
+            __m512 wv[4];
+            for (int v = 0; v < 4; v++) wv[v] = _mm512_loadu_ps(w + ((size_t)s * K + k) * NB + 16 * v);
+            for (int r = 0; r < MR; r++) {
+                __m512 xb = _mm512_set1_ps(x[r * ldx + k]);
+                for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_fmadd_ps(xb, wv[v], acc[r][s][v]);
+            }
+        }
+    for (int s = 0; s < S; s++) store_block(MR, acc, s, y, ldy, c0 + s * NB, N, ep);
+}
+
+/* every (MR, S) pair with S <= S_OF_MR[MR], as compile-time constants */
+#define DISPATCH(FN, mr, s, ...) switch (mr * 8 + s) { \
+    case 9: FN(1, 1, __VA_ARGS__); break; case 10: FN(1, 2, __VA_ARGS__); break; \
+    case 11: FN(1, 3, __VA_ARGS__); break; case 12: FN(1, 4, __VA_ARGS__); break; \
+    case 13: FN(1, 5, __VA_ARGS__); break; case 14: FN(1, 6, __VA_ARGS__); break; \
+    case 17: FN(2, 1, __VA_ARGS__); break; case 18: FN(2, 2, __VA_ARGS__); break; \
+    case 19: FN(2, 3, __VA_ARGS__); break; case 25: FN(3, 1, __VA_ARGS__); break; \
+    case 26: FN(3, 2, __VA_ARGS__); break; case 33: FN(4, 1, __VA_ARGS__); break; \
+    case 41: FN(5, 1, __VA_ARGS__); break; default: FN(6, 1, __VA_ARGS__); }
+
+/* y (Ps, M, N) = epilogue(x (Ps, M, K) @ W_p); w: packed parts, wstride elements apart;
+ * bias (Ps, N) or NULL; res (Ps, M, N) or NULL. */
+void parco_gemm_f32(int Ps, int M, int K, int N, const float *x, const float *w, long wstride,
+                    const float *bias, int gelu, const float *res, float alpha, float *y) {
+    int nb = (N + NB - 1) / NB;
+    for (int p = 0; p < Ps; p++) {
+        const float *wp = w + (size_t)p * wstride;
+        /* one row tile: S blocks at a time; several: one block at a time for all row tiles (it stays in L2) */
+        int group = M <= MR_MAX ? S_OF_MR[M] : 1;
+        for (int c0 = 0; c0 < nb; c0 += group)
+        for (int m0 = 0; m0 < M; m0 += MR_MAX) {
+            int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;
+            size_t row = (size_t)p * M + m0;
+            epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu};
+            for (int c = c0; c < c0 + group && c < nb;) {
+                int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];
+                s = c0 + group - c < s ? c0 + group - c : s;
+                DISPATCH(tile_f32, mr, s, K, x + row * K, K, wp + (size_t)K * NB * c, y + row * N, N, c * NB, N, &ep)
+                c += s;
+            }
+        }
+    }
+}
+
+/* ---- bf16 weights, bf16-rounded activations, float32 accumulation (vdpbf16ps) ------------ */
+#ifdef __AVX512BF16__
+static inline __attribute__((always_inline)) void tile_bf16(int MR, int S, int K, const uint32_t *xp, long ldx,
+        const uint16_t *w, float *y, long ldy, int c0, int N, const epilogue *ep) {
+    __m512 acc[MR_MAX][S_MAX][4];
+    for (int r = 0; r < MR; r++)
+        for (int s = 0; s < S; s++)
+            for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_ps();
+    for (int kk = 0; kk < K / 2; kk++)
+        for (int s = 0; s < S; s++) {
+            __m512bh wv[4];
+            for (int v = 0; v < 4; v++)
+                wv[v] = (__m512bh)_mm512_loadu_si512((const void *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v));
+            for (int r = 0; r < MR; r++) {
+                __m512bh xb = (__m512bh)_mm512_set1_epi32((int)xp[r * ldx + kk]);
+                for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_dpbf16_ps(acc[r][s][v], xb, wv[v]);
+            }
+        }
+    for (int s = 0; s < S; s++) store_block(MR, acc, s, y, ldy, c0 + s * NB, N, ep);
+}
+
+static inline uint16_t bf16_round(float f) {   /* round to nearest even, like torch's .to(bfloat16) */
+    union { float f; uint32_t u; } c = {f};
+    if ((c.u & 0x7f800000u) == 0x7f800000u) return (uint16_t)((c.u >> 16) | ((c.u & 0xffff) ? 0x40 : 0));
+    return (uint16_t)((c.u + 0x7fffu + ((c.u >> 16) & 1u)) >> 16);
+}
+
+static __thread uint16_t *xbuf;
+static __thread size_t xcap;
+
+int parco_gemm_bf16(int Ps, int M, int K, int N, const float *x, const uint16_t *w, long wstride,
+                    const float *bias, int gelu, const float *res, float alpha, float *y) {
+    size_t need = (size_t)M * K;
+    int nb = (N + NB - 1) / NB;
+    if (need > xcap) {
+        uint16_t *nbuf = realloc(xbuf, need * sizeof(uint16_t));
+        if (!nbuf) return -1;
+        xbuf = nbuf;
+        xcap = need;
+    }
+    for (int p = 0; p < Ps; p++) {
+        const float *xs = x + (size_t)p * M * K;
+        for (size_t i = 0; i < need; i++) xbuf[i] = bf16_round(xs[i]);
+        const uint16_t *wp = w + (size_t)p * wstride;
+        /* one row tile: S blocks at a time; several: one block at a time for all row tiles (it stays in L2) */
+        int group = M <= MR_MAX ? S_OF_MR[M] : 1;
+        for (int c0 = 0; c0 < nb; c0 += group)
+        for (int m0 = 0; m0 < M; m0 += MR_MAX) {
+            int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;
+            size_t row = (size_t)p * M + m0;
+            epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu};
+            for (int c = c0; c < c0 + group && c < nb;) {
+                int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];
+                s = c0 + group - c < s ? c0 + group - c : s;
+                DISPATCH(tile_bf16, mr, s, K, (const uint32_t *)(xbuf + (size_t)m0 * K), K / 2,
+                         wp + (size_t)K * NB * c, y + row * N, N, c * NB, N, &ep)
+                c += s;
+            }
+        }
+    }
+    return 0;
+}
+#else
+int parco_gemm_bf16(int Ps, int M, int K, int N, const float *x, const uint16_t *w, long wstride,
+                    const float *bias, int gelu, const float *res, float alpha, float *y) {
+    return -2;
+}
+#endif
+
+/* ---- LayerNorm over the last axis with per-part affine: y = (x - mean) / sqrt(var + eps) * g + b */
+void parco_layernorm(int Ps, int M, int D, const float *x, const float *g, const float *b, float eps, float *y) {
+    for (int p = 0; p < Ps; p++) {
+        const float *gp = g + (size_t)p * D, *bp = b + (size_t)p * D;
+        for (int m = 0; m < M; m++) {
+            const float *xr = x + ((size_t)p * M + m) * D;
+            float *yr = y + ((size_t)p * M + m) * D;
+            double s = 0.0, ss = 0.0;
+            for (int j = 0; j < D; j++) s += xr[j];
+            float mean = (float)(s / D);
+            for (int j = 0; j < D; j++) { float c = xr[j] - mean; ss += (double)c * c; }
+            float inv = 1.0f / sqrtf((float)(ss / D) + eps);
+            for (int j = 0; j < D; j++) yr[j] = (xr[j] - mean) * inv * gp[j] + bp[j];
+        }
+    }
+}
+
+/* ---- coordination input: row m of part p = concat over q != p (canonical order) of src[q][m] */
+void parco_others(int P, int p0, int Ps, int M, int D, const float *src, float *out) {
+    for (int p = p0; p < p0 + Ps; p++)
+        for (int m = 0; m < M; m++) {
+            float *o = out + ((size_t)(p - p0) * M + m) * (size_t)(P - 1) * D;
+            for (int q = 0; q < P; q++) {
+                if (q == p) continue;
+                const float *s = src + ((size_t)q * M + m) * D;
+                for (int j = 0; j < D; j++) *o++ = s[j];
+            }
+        }
+}
+
+/* ---- causal attention over the KV cache -----------------------------------------------------
+ * qkv (Ps, B, n, 3, H, hd): the new positions pos..pos+n-1 of Ps parts; their keys and values
+ * are written into kv (2, P_all, B, H, T, hd) at part offset p0, then every query j attends to
+ * cache positions 0..pos+j. out (Ps, B, n, H, hd). */
+void parco_attend(int P_all, int p0, int Ps, int B, int n, int H, int hd, int T, int pos,
+                  const float *qkv, float *kv, float *out) {
+    size_t plane = (size_t)P_all * B * H * T * hd;
+    float scale = 1.0f / sqrtf((float)hd);
+    float s[T > 0 ? T : 1];
+    for (int p = 0; p < Ps; p++)
+        for (int b = 0; b < B; b++)
+            for (int h = 0; h < H; h++) {
+                size_t head = ((((size_t)(p0 + p) * B + b) * H + h) * T) * hd;
+                float *kc = kv + head, *vc = kv + plane + head;
+                for (int j = 0; j < n; j++) {
+                    const float *r = qkv + ((((size_t)p * B + b) * n + j) * 3) * H * hd;
+                    for (int e = 0; e < hd; e++) {
+                        kc[(size_t)(pos + j) * hd + e] = r[(size_t)(H + h) * hd + e];
+                        vc[(size_t)(pos + j) * hd + e] = r[(size_t)(2 * H + h) * hd + e];
+                    }
+                }
+                for (int j = 0; j < n; j++) {
+                    const float *q = qkv + ((((size_t)p * B + b) * n + j) * 3) * H * hd + (size_t)h * hd;
+                    int L = pos + j + 1;
+                    float mx = -INFINITY;
+                    for (int t = 0; t < L; t++) {
+                        float a = 0.0f;
+                        for (int e = 0; e < hd; e++) a += q[e] * kc[(size_t)t * hd + e];
+                        s[t] = a * scale;
+                        mx = s[t] > mx ? s[t] : mx;
+                    }
+                    float tot = 0.0f;
+                    for (int t = 0; t < L; t += 16) {
+                        int left = L - t;
+                        __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1);
+                        __m512 e = _ZGVeN16v_expf(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, s + t), _mm512_set1_ps(mx)));
+                        e = _mm512_maskz_mov_ps(m, e);
+                        _mm512_mask_storeu_ps(s + t, m, e);
+                        tot += _mm512_reduce_add_ps(e);
+                    }
+                    float inv = 1.0f / tot;
+                    float *o = out + (((size_t)p * B + b) * n + j) * H * hd + (size_t)h * hd;
+                    for (int e = 0; e < hd; e++) o[e] = 0.0f;
+                    for (int t = 0; t < L; t++) {
+                        float wgt = s[t] * inv;
+                        for (int e = 0; e < hd; e++) o[e] += wgt * vc[(size_t)t * hd + e];
+                    }
+                }
+            }
+}
