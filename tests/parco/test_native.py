@@ -1,0 +1,129 @@
+"""Native decode kernels (parco.native): each kernel against the torch ops it replaces, the
+compile-and-cache steps, and the fallback to the torch path when nothing can be built."""
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from parco import native
+from parco.config import TransformerConfig
+from parco.sampling import BACKEND_ENV, decode_plan, resolve_backend, sample
+from parco.transformer import ParCoTransformer
+
+
+@pytest.fixture(scope="module")
+def kernels():
+    k = native.kernels()
+    if k is None:
+        pytest.skip(f"native decode kernels unavailable: {native.status()}")
+    return k
+
+
+@pytest.fixture
+def fresh_state(monkeypatch, tmp_path):
+    """A build state of its own (a private cache folder); the process's kernels come back after."""
+    monkeypatch.setenv(native.NATIVE_CACHE_ENV, str(tmp_path))
+    native._reset_for_tests()
+    yield tmp_path
+    native._reset_for_tests()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("M", [1, 2, 7, 13])
+@pytest.mark.parametrize("K, N", [(256, 768), (96, 513), (32, 96)])
+def test_gemm_with_its_epilogue_equals_torch(kernels, dtype, M, K, N):
+    if dtype == torch.bfloat16 and not kernels.has_bf16:
+        pytest.skip("no AVX512-BF16")
+    g = torch.Generator().manual_seed(M * 1000 + N)
+    P, p0, Ps = 6, 2, 3
+    w, b = torch.randn(P, K, N, generator=g) * 0.1, torch.randn(P, N, generator=g)
+    x, res = torch.randn(P, M, K, generator=g), torch.randn(P, M, N, generator=g)
+    lin = native.pack(w, b, dtype)
+    xs, ws = x[p0:p0 + Ps], w[p0:p0 + Ps]
+    if dtype == torch.bfloat16:                                   # bf16-rounded operands, float32 sums
+        xs, ws = xs.bfloat16().float(), ws.bfloat16().float()
+    lin_out = torch.baddbmm(b[p0:p0 + Ps, None], xs, ws)
+    plain = kernels.gemm(x[p0:p0 + Ps].contiguous(), lin, p0)
+    fused = kernels.gemm(x[p0:p0 + Ps].contiguous(), lin, p0, gelu=True, res=res[p0:p0 + Ps].contiguous(), alpha=0.7)
+    torch.testing.assert_close(plain, lin_out, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(fused, res[p0:p0 + Ps] + 0.7 * F.gelu(lin_out), atol=2e-5, rtol=1e-5)
+
+
+def test_bf16_packing_needs_an_even_input_width():
+    with pytest.raises(ValueError, match="even input width"):
+        native.pack(torch.zeros(2, 3, 16), None, torch.bfloat16)
+
+
+def test_layernorm_others_and_attention_equal_torch(kernels):
+    g = torch.Generator().manual_seed(1)
+    P, M, D, p0, Ps = 6, 4, 32, 1, 3
+    x, w, b = torch.randn(P, M, D, generator=g) * 3 + 1, torch.randn(P, D, generator=g), torch.randn(P, D, generator=g)
+    got = kernels.layernorm(x[p0:p0 + Ps].contiguous(), w, b, 1e-5, p0)
+    ref = torch.addcmul(b[p0:p0 + Ps, None], F.layer_norm(x[p0:p0 + Ps], (D,), eps=1e-5), w[p0:p0 + Ps, None])
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+    ref = torch.stack([torch.cat([x[q] for q in range(P) if q != p], -1) for p in range(p0, p0 + Ps)])
+    assert torch.equal(kernels.others(x, p0, Ps), ref)
+    for B, n, pos in [(2, 1, 0), (2, 1, 20), (1, 4, 6)]:          # one new position, several (draft verify)
+        H, hd, T = 4, 8, 51
+        kv = torch.randn(2, P, B, H, T, hd, generator=g)
+        kv_ref = kv.clone()
+        qkv = torch.randn(Ps, B * n, 3 * H * hd, generator=g)
+        got = kernels.attend(qkv, kv, p0, B, n, pos)
+        h = qkv.view(Ps, B, n, 3, H, hd)
+        kv_ref[:, p0:p0 + Ps, :, :, pos:pos + n] = h[:, :, :, 1:].permute(3, 0, 1, 4, 2, 5)
+        q = h[:, :, :, 0].permute(0, 1, 3, 2, 4).reshape(Ps * B, H, n, hd)
+        mask = torch.ones(n, pos + n, dtype=torch.bool).tril(diagonal=pos)
+        ref = F.scaled_dot_product_attention(q, kv_ref[0, p0:p0 + Ps, :, :, :pos + n].flatten(0, 1),
+                                             kv_ref[1, p0:p0 + Ps, :, :, :pos + n].flatten(0, 1), attn_mask=mask)
+        ref = ref.view(Ps, B, H, n, hd).permute(0, 1, 3, 2, 4).reshape(Ps, B * n, H * hd)
+        torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+        assert torch.equal(kv[:, :, :, :, :pos + n], kv_ref[:, :, :, :, :pos + n])   # keys/values written
+
+
+def test_a_build_is_compiled_once_then_loaded_from_the_cache(kernels, fresh_state):
+    assert native.kernels() is not None and native.status().startswith("compiled")
+    built = sorted(p.name for p in fresh_state.iterdir())
+    assert len(built) == 1 and built[0].startswith("decode_") and built[0].endswith(".so")   # no temporaries
+    native._reset_for_tests()
+    assert native.kernels() is not None and native.status().startswith("cached")
+
+
+@pytest.mark.parametrize("how", ["off", "no compiler", "broken compiler"])
+def test_without_kernels_the_sampler_runs_the_torch_path(fresh_state, monkeypatch, caplog, how):
+    if how == "off":
+        monkeypatch.setenv(native.NATIVE_ENV, "0")
+    elif how == "no compiler":
+        monkeypatch.setattr(native.cbuild, "find_compiler", lambda: None)
+    else:
+        monkeypatch.setenv("CC", "false")                             # a compiler that always fails
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
+    cond = torch.randn(2, 8, generator=torch.Generator().manual_seed(0))
+    with caplog.at_level(logging.WARNING, logger="parco.native"):
+        assert resolve_backend(model, "fp32", "native") == "torch"
+        got = sample(model, cond, max_tokens=6, return_logits=True)
+        sample(model, cond, max_tokens=6)
+    assert native.kernels() is None
+    status = native.status()
+    assert {"off": "off", "no compiler": "no C compiler", "broken compiler": "compile failed"}[how] in status
+    warned = [r for r in caplog.records if r.name == "parco.native"]
+    assert len(warned) == (0 if how == "off" else 1) and all("torch path" in r.getMessage() for r in warned)
+    assert not list(fresh_state.iterdir())                            # nothing half-written
+    ref = sample(model, cond, max_tokens=6, return_logits=True, backend="torch")
+    assert torch.equal(got.tokens, ref.tokens) and torch.equal(got.logits, ref.logits)
+
+
+def test_backend_choice(kernels, monkeypatch):
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
+    assert decode_plan(model).backend == "native"                         # the default where it builds
+    assert decode_plan(model, "int8").backend == "torch"                  # no native int8 kernels
+    monkeypatch.setenv(BACKEND_ENV, "torch")
+    assert decode_plan(model).backend == "torch"
+    assert decode_plan(model, backend="native").backend == "native"      # the argument wins
+    monkeypatch.setenv(BACKEND_ENV, "cuda")
+    with pytest.raises(ValueError, match=BACKEND_ENV):
+        decode_plan(model)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        sample(model, torch.zeros(1, 8), backend="fast")
