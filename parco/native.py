@@ -35,7 +35,7 @@ NATIVE_CACHE_ENV = "PARCO_NATIVE_CACHE"  # cache folder (default $XDG_CACHE_HOME
 CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-Wl,--no-undefined")
 LIBS = ("-lmvec", "-lm")                 # glibc's vector erff / expf (GELU, softmax)
 SOURCE = Path(__file__).with_name("native_decode.c")
-ABI = 4                                  # parco_abi() of a source this module can drive
+ABI = 5                                  # parco_abi() of a source this module can drive
 NB = 64                                  # column block of the packed weights (as in the C file)
 
 _log = logging.getLogger(__name__)
@@ -151,6 +151,47 @@ def pack(w: torch.Tensor, bias: torch.Tensor | None, dtype: torch.dtype) -> Pack
 _F, _I, _L, _P = ctypes.c_float, ctypes.c_int, ctypes.c_long, ctypes.c_void_p
 
 
+class _Lin(ctypes.Structure):
+    _fields_ = [("w", _P), ("stride", _L), ("bias", _P), ("K", _I), ("N", _I)]
+
+
+class LayerArgs(ctypes.Structure):
+    """``layer_t`` of native_decode.c: one layer's weights (set once per plan, layer and part slice)
+    and one step's activations (set per call)."""
+    _fields_ = ([(n, _I) for n in ("P", "p0", "Ps", "M", "B", "n", "pos", "H", "T", "d", "bf16", "n_fuse", "paper")]
+                + [(n, _F) for n in ("alpha", "eps_ln1", "eps_ln2", "eps_coord", "eps_next")]
+                + [(n, _P) for n in ("ln1_g", "ln1_b", "ln2_g", "ln2_b")]
+                + [(n, _Lin) for n in ("qkv", "proj", "fc", "fc2")]
+                + [("coord_g", _P), ("coord_b", _P), ("fuse", _Lin * 4), ("next_g", _P), ("next_b", _P)]
+                + [(n, _P) for n in ("x", "src", "kv", "out", "src_next")])
+
+
+def _lin(p: Packed) -> _Lin:
+    return _Lin(p.w.data_ptr(), p.stride, None if p.bias is None else p.bias.data_ptr(), p.K, p.N)
+
+
+def layer_args(P: int, p0: int, Ps: int, H: int, block: tuple, coord: tuple | None, next_norm: tuple | None,
+               alpha: float, paper: bool) -> LayerArgs:
+    """The fixed part of a layer call: ``block = (ln1, qkv, proj, ln2, fc, fc2)`` (LayerNorms as
+    ``(g (P, d), b (P, d), eps)``, linears as ``Packed``), ``coord = (norm, [fuse Packed...])`` or None,
+    ``next_norm``: the next layer's pre-fuse LayerNorm (code variant) or None."""
+    ln1, qkv, proj, ln2, fc, fc2 = block
+    a = LayerArgs(P=P, p0=p0, Ps=Ps, H=H, d=qkv.K, bf16=int(qkv.w.dtype == torch.bfloat16), paper=int(paper),
+                  alpha=alpha, eps_ln1=ln1[2], eps_ln2=ln2[2], ln1_g=ln1[0].data_ptr(), ln1_b=ln1[1].data_ptr(),
+                  ln2_g=ln2[0].data_ptr(), ln2_b=ln2[1].data_ptr(), qkv=_lin(qkv), proj=_lin(proj), fc=_lin(fc),
+                  fc2=_lin(fc2))
+    if coord is not None:
+        norm, fuse = coord
+        if len(fuse) > 4:
+            raise ValueError(f"the native layer runs at most 4 FuseMLP layers, got {len(fuse)}")
+        a.coord_g, a.coord_b, a.eps_coord, a.n_fuse = norm[0].data_ptr(), norm[1].data_ptr(), norm[2], len(fuse)
+        for j, f in enumerate(fuse):
+            a.fuse[j] = _lin(f)
+    if next_norm is not None:
+        a.next_g, a.next_b, a.eps_next = next_norm[0].data_ptr(), next_norm[1].data_ptr(), next_norm[2]
+    return a
+
+
 class Kernels:
     """Typed entry points of the library; tensors are float32, contiguous, on the CPU."""
 
@@ -163,6 +204,7 @@ class Kernels:
             ("parco_layernorm", [_I, _I, _I, _P, _P, _P, _F, _P], None),
             ("parco_others", [_I, _I, _I, _I, _I, _P, _P], None),
             ("parco_attend", [_I, _I, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P], None),
+            ("parco_layer", [ctypes.POINTER(LayerArgs)], _I),
         ]:
             fn = getattr(lib, name)
             fn.argtypes, fn.restype = args, res
@@ -201,6 +243,20 @@ class Kernels:
         out = torch.empty(Ps, M, (P - 1) * D)
         self.lib.parco_others(P, p0, Ps, M, D, src.data_ptr(), out.data_ptr())
         return out
+
+    def layer(self, a: LayerArgs, x: torch.Tensor, src: torch.Tensor | None, kv: torch.Tensor, B: int, n: int,
+              pos: int, next_src: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One layer of the parts ``a.p0 ..`` on ``x (Ps, B*n, d)``: returns the new streams and, with
+        ``next_src``, the next layer's coordination input (their pre-fuse LayerNorm)."""
+        out = torch.empty_like(x)
+        nxt = torch.empty_like(x) if next_src else None
+        a = LayerArgs.from_buffer_copy(a)      # the fixed part stays untouched (concurrent samplers)
+        a.M, a.B, a.n, a.pos, a.T = x.shape[1], B, n, pos, kv.shape[4]
+        a.x, a.src, a.kv, a.out = x.data_ptr(), None if src is None else src.data_ptr(), kv.data_ptr(), out.data_ptr()
+        a.src_next = None if nxt is None else nxt.data_ptr()
+        if self.lib.parco_layer(ctypes.byref(a)):
+            raise MemoryError("native decode layer: no memory for its scratch buffer")
+        return out, nxt
 
     def attend(self, qkv: torch.Tensor, kv: torch.Tensor, p0: int, B: int, n: int, pos: int) -> torch.Tensor:
         """``qkv (Ps, B*n, 3d)`` at positions ``pos..pos+n-1``; ``kv (2, P, B, H, T, hd)`` (written)."""

@@ -30,7 +30,7 @@
 __m512 _ZGVeN16v_erff(__m512);   /* glibc libmvec: erff on 16 lanes */
 __m512 _ZGVeN16v_expf(__m512);   /* glibc libmvec: expf on 16 lanes */
 
-int parco_abi(void) { return 4; }
+int parco_abi(void) { return 5; }
 
 int parco_has_bf16(void) {
 #ifdef __AVX512BF16__
@@ -276,4 +276,89 @@ void parco_attend(int P_all, int p0, int Ps, int B, int n, int H, int hd, int T,
                     }
                 }
             }
+}
+
+/* ---- one whole layer (coordination step, then the block) for the parts p0..p0+Ps-1 ----------
+ * The same ops as the calls above, in one call: parco.sampling's per-layer hand-off is then one
+ * C call per thread. Intermediate activations live in a per-thread scratch buffer. */
+typedef struct {
+    const void *w;           /* packed weights of all parts (float32 or bf16 by layer_t.bf16) */
+    long stride;             /* elements from one part's weights to the next */
+    const float *bias;       /* (P, N) or NULL */
+    int K, N;
+} lin_t;
+
+typedef struct {
+    int P, p0, Ps, M, B, n, pos, H, T, d, bf16, n_fuse, paper;
+    float alpha, eps_ln1, eps_ln2, eps_coord, eps_next;
+    const float *ln1_g, *ln1_b, *ln2_g, *ln2_b;
+    lin_t qkv, proj, fc, fc2;
+    const float *coord_g, *coord_b;   /* this layer's pre-fuse LayerNorm; NULL: no coordination step */
+    lin_t fuse[4];
+    const float *next_g, *next_b;     /* the next layer's pre-fuse LayerNorm (code variant) or NULL */
+    const float *x;                   /* (Ps, M, d) the parts' streams */
+    const float *src;                 /* (P, M, d) every part's coordination input, or NULL */
+    float *kv;                        /* (2, P, B, H, T, hd) this layer's cache */
+    float *out;                       /* (Ps, M, d) */
+    float *src_next;                  /* (Ps, M, d) the next layer's coordination input, or NULL */
+} layer_t;
+
+static __thread float *scratch;
+static __thread size_t scratch_cap;
+
+static int lin_run(const layer_t *a, const lin_t *l, const float *x, int gelu, const float *res, float alpha,
+                   float *y) {
+    const float *bias = l->bias ? l->bias + (size_t)a->p0 * l->N : NULL;
+    if (a->bf16)
+        return parco_gemm_bf16(a->Ps, a->M, l->K, l->N, x, (const uint16_t *)l->w + (size_t)a->p0 * l->stride,
+                               l->stride, bias, gelu, res, alpha, y);
+    parco_gemm_f32(a->Ps, a->M, l->K, l->N, x, (const float *)l->w + (size_t)a->p0 * l->stride, l->stride,
+                   bias, gelu, res, alpha, y);
+    return 0;
+}
+
+int parco_layer(const layer_t *a) {
+    int d = a->d, Ps = a->Ps, M = a->M, p0 = a->p0;
+    size_t rows = (size_t)Ps * M;
+    int wide = a->fc.N > 3 * d ? a->fc.N : 3 * d;
+    for (int j = 0; a->coord_g && j < a->n_fuse; j++) {
+        if (a->fuse[j].N > wide) wide = a->fuse[j].N;
+        if (a->fuse[j].K > wide) wide = a->fuse[j].K;
+    }
+    size_t need = rows * ((size_t)3 * d + 2 * (size_t)wide);
+    if (need > scratch_cap) {
+        float *nbuf = realloc(scratch, need * sizeof(float));
+        if (!nbuf) return -1;
+        scratch = nbuf;
+        scratch_cap = need;
+    }
+    float *xc = scratch, *x2 = xc + rows * d, *h = x2 + rows * d, *u = h + rows * d, *v = u + rows * wide;
+    const float *x = a->x;
+    if (a->coord_g) {
+        parco_others(a->P, p0, Ps, M, d, a->src, u);
+        float *in = u, *o = v;
+        for (int j = 0; j < a->n_fuse - 1; j++) {
+            if (lin_run(a, &a->fuse[j], in, 1, NULL, 1.0f, o)) return -1;
+            float *t = in; in = o; o = t;
+        }
+        const lin_t *last = &a->fuse[a->n_fuse - 1];
+        if (a->paper) {
+            if (lin_run(a, last, in, 1, x, a->alpha, o)) return -1;
+            parco_layernorm(Ps, M, d, o, a->coord_g + (size_t)p0 * d, a->coord_b + (size_t)p0 * d, a->eps_coord, xc);
+        } else if (lin_run(a, last, in, 1, a->src + (size_t)p0 * M * d, a->alpha, xc)) {
+            return -1;
+        }
+        x = xc;
+    }
+    parco_layernorm(Ps, M, d, x, a->ln1_g + (size_t)p0 * d, a->ln1_b + (size_t)p0 * d, a->eps_ln1, h);
+    if (lin_run(a, &a->qkv, h, 0, NULL, 1.0f, u)) return -1;                       /* (rows, 3d) */
+    parco_attend(a->P, p0, Ps, a->B, a->n, a->H, d / a->H, a->T, a->pos, u, a->kv, h);
+    if (lin_run(a, &a->proj, h, 0, x, 1.0f, x2)) return -1;                        /* x + attn */
+    parco_layernorm(Ps, M, d, x2, a->ln2_g + (size_t)p0 * d, a->ln2_b + (size_t)p0 * d, a->eps_ln2, h);
+    if (lin_run(a, &a->fc, h, 1, NULL, 1.0f, u)) return -1;                        /* (rows, 4d) */
+    if (lin_run(a, &a->fc2, u, 0, x2, 1.0f, a->out)) return -1;                    /* x + mlp */
+    if (a->src_next)
+        parco_layernorm(Ps, M, d, a->out, a->next_g + (size_t)p0 * d, a->next_b + (size_t)p0 * d, a->eps_next,
+                        a->src_next);
+    return 0;
 }

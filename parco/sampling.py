@@ -247,6 +247,7 @@ class DecodePlan:
                                      for i in range(1, cfg.n_layers)]
         self.n_ln_f = ln([p.ln_f for p in parts])
         self.n_head = lin([p.head for p in parts], torch.float32)
+        self._calls: dict = {}    # (layer, part slice) -> native.LayerArgs
 
     def new_cache(self, batch: int) -> list[torch.Tensor]:
         """Keys and values per layer: ``(2, P, B, H, block_size, head_dim)`` float32, left
@@ -332,25 +333,32 @@ class DecodePlan:
 
     def _step_stacked(self, x: torch.Tensor, B: int, n: int, pos: int, mask, cache) -> torch.Tensor:
         cfg = self.cfg
-        P = cfg.n_parts
+        P, last = cfg.n_parts, cfg.n_layers - 1
         workers = min(getattr(_LOCAL, "workers", 1), P)
         bounds = [round(g * P / workers) for g in range(workers + 1)]
         slices = [slice(bounds[g], bounds[g + 1]) for g in range(workers)]
-        if self.kernels is not None:
-            layer, src_of, head = self._layer_native, self._src_native, self._head_native
+        if self.kernels is not None:   # one C call per layer and slice (native.Kernels.layer)
+            more = self.n_coord is not None and cfg.fuse_variant != "paper"
+
+            def run_layer(i, sl, x, src):
+                y, nxt = self.kernels.layer(self._layer_call(i, sl), x, src, cache[i], B, n, pos, more and i < last)
+                if i == last:
+                    return self._head_native(y, sl), None
+                return y, nxt if nxt is not None else self._src_native(y, i + 1, sl)
+            src = self._src_native(x, 1, slice(0, P))
         else:
-            layer, src_of, head = self._layer_stacked, self._src_stacked, self._head_stacked
-        src = src_of(x, 1, slice(0, P))
+            def run_layer(i, sl, x, src):
+                y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
+                if i == last:
+                    return self._head_stacked(y, sl), None
+                return y, self._src_stacked(y, i + 1, sl)
+            src = self._src_stacked(x, 1, slice(0, P))
         for i in range(cfg.n_layers):
             outs: list = [None] * workers
 
             def run(g, i=i, x=x, src=src):
                 sl = slices[g]
-                y = layer(i, sl, x[sl] if workers > 1 else x, src, B, n, pos, mask, cache)
-                if i + 1 < cfg.n_layers:
-                    outs[g] = (y, src_of(y, i + 1, sl))
-                else:
-                    outs[g] = (head(y, sl), None)
+                outs[g] = run_layer(i, sl, x[sl] if workers > 1 else x, src)
 
             if workers > 1:
                 futures = [_POOL.submit(run, g) for g in range(1, workers)]
@@ -394,7 +402,22 @@ class DecodePlan:
         y = self._mm(F.gelu(self._mm(self._lns(x, ln2, sl), fc, sl)), fc2, sl)
         return x + y
 
-    # ----- native kernels: the stacked layout's ops, each one C call over the parts ``sl`` -------
+    # ----- native kernels: the stacked layout's ops, one C call per layer over the parts ``sl`` ---
+    def _layer_call(self, i: int, sl: slice):
+        """The fixed arguments of layer i over the parts ``sl`` (built once per plan and slice)."""
+        key = (i, sl.start, sl.stop)
+        a = self._calls.get(key)
+        if a is None:
+            cfg = self.cfg
+            nxt = None
+            if self.n_coord is not None and i + 1 < cfg.n_layers and cfg.fuse_variant != "paper":
+                nxt = self.n_coord[i + 1][0]
+            a = self._calls[key] = native.layer_args(
+                cfg.n_parts, sl.start, sl.stop - sl.start, cfg.n_heads, self.n_blocks[i],
+                self.n_coord[i] if i and self.n_coord is not None else None, nxt, cfg.alpha,
+                cfg.fuse_variant == "paper")
+        return a
+
     def _src_native(self, x: torch.Tensor, layer: int, sl: slice) -> torch.Tensor | None:
         if self.n_coord is None or layer >= self.cfg.n_layers:
             return None
@@ -405,25 +428,6 @@ class DecodePlan:
     def _head_native(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
         k = self.kernels
         return k.gemm(k.layernorm(x, *self.n_ln_f, sl.start), self.n_head, sl.start)
-
-    def _layer_native(self, i: int, sl: slice, x: torch.Tensor, src, B: int, n: int, pos: int,
-                      mask, cache) -> torch.Tensor:
-        """``_layer_stacked`` in native kernels (bias, GELU and residual fused into the matmuls;
-        attention writes the cache); ``x (Ps, B*n, d)`` contiguous."""
-        cfg, k, p0 = self.cfg, self.kernels, sl.start
-        if i and self.n_coord is not None:
-            norm, fuse = self.n_coord[i]
-            y = k.others(src, p0, x.shape[0])                                  # (Ps, M, (P-1) d)
-            for f in fuse[:-1]:
-                y = k.gemm(y, f, p0, gelu=True)
-            if cfg.fuse_variant == "paper":
-                x = k.layernorm(k.gemm(y, fuse[-1], p0, gelu=True, res=x, alpha=cfg.alpha), *norm, p0)
-            else:
-                x = k.gemm(y, fuse[-1], p0, gelu=True, res=src[sl], alpha=cfg.alpha)
-        ln1, qkv, proj, ln2, fc, fc2 = self.n_blocks[i]
-        h = k.gemm(k.layernorm(x, *ln1, p0), qkv, p0)                          # (Ps, M, 3d)
-        x = k.gemm(k.attend(h, cache[i], p0, B, n, pos), proj, p0, res=x)
-        return k.gemm(k.gemm(k.layernorm(x, *ln2, p0), fc, p0, gelu=True), fc2, p0, res=x)
 
     def _coord_input(self, x: torch.Tensor, layer: int, p: int) -> torch.Tensor | None:
         """What part p contributes to the coordination before ``layer``: its normalised stream

@@ -127,3 +127,15 @@ def test_backend_choice(kernels, monkeypatch):
         decode_plan(model)
     with pytest.raises(ValueError, match="backend must be one of"):
         sample(model, torch.zeros(1, 8), backend="fast")
+
+
+@pytest.mark.parametrize("variant", [{"fuse_variant": "paper"}, {"fuse": False}, {"parts": "uplow"}])
+def test_native_sampler_equals_torch_on_the_config_variants(kernels, variant):
+    torch.manual_seed(2)
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8, **variant)).eval()
+    cond = torch.randn(3, 8, generator=torch.Generator().manual_seed(5))
+    ref = sample(model, cond, max_tokens=12, min_tokens=12, return_logits=True, backend="torch")
+    got = sample(model, cond, max_tokens=12, min_tokens=12, return_logits=True, backend="native")
+    assert decode_plan(model, backend="native").backend == "native"
+    assert torch.equal(got.tokens, ref.tokens)
+    torch.testing.assert_close(got.logits, ref.logits, atol=1e-5 * float(ref.logits.abs().max()), rtol=1e-5)
