@@ -36,7 +36,8 @@ part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side 
 any parameter changes (tensor identity, storage or in-place version), so training
 loops can call ``sample`` between optimiser steps. ``precision``:
 
-* ``"fp32"``: the model's own weights (no copy); token-exact with the full recompute.
+* ``"fp32"``: float32 weights (per-part layout: the model's own tensors; stacked and native plans
+  hold copies); token-exact with the full recompute.
 * ``"bf16"``: block and FuseMLP matmul weights stored in bfloat16 (half the bytes);
   activations, biases, LayerNorms, the KV cache, the condition projection and the
   heads stay float32.
@@ -57,11 +58,23 @@ from the verified argmax, which replaces it. The result is the plain greedy resu
 ``precision`` (logits equal up to float32 rounding). With B > 1 a round advances by the
 smallest acceptance among the rows, so it pays off at B = 1.
 
+**Backends.** A stacked fp32 / bf16 plan on the CPU runs on the ``"native"`` backend by default:
+``parco.native`` compiles C kernels at first use (gcc ``-O3 -march=native``, cached on disk) and
+each layer of a step is one C call per part slice (coordination input, FuseMLP, LayerNorms,
+attention over the KV cache, the matmuls over weights packed into contiguous column blocks, with
+bias, GELU and residual fused into them; bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
+float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16). fp32 native is
+token-exact with the full recompute (logits within float32 rounding). ``"torch"`` is the torch-op
+path above; it is used where the kernels cannot run (no compiler, no AVX-512, int8, per-part
+layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
+(``resolve_backend``; ``DecodePlan.backend`` says which ran).
+
 **Threads.** On the CPU one small matrix-vector product runs on one core (MKL does not
 split a 0.3-4 MB matrix), so the parts of every layer are split over
 ``torch.get_num_threads()`` Python threads (stacked layout: contiguous part slices, one
 batched op per slice), each running its ops with one intra-op thread
-(the ops release the GIL); same ops, same results. ``torch.get_num_threads()`` is restored
+(the ops and the native kernels' ctypes calls release the GIL); same ops, same results.
+``torch.get_num_threads()`` is restored
 afterwards. Not with dropout on (the masks would be drawn in thread order), and not for
 int8 steps of fewer than 8 rows (one thread is faster there).
 """
