@@ -192,7 +192,7 @@ def main() -> None:
     print(f"\nspeed-ups divide the time of 'full recompute fp32 (stacked)' (torch, same run, same B); "
           f"peak RSS is the process maximum so far (it holds the fp32 weights and every plan's copies: "
           f"torch stacked fp32 / bf16 / int8, native packed fp32 / bf16, each ~4 / 2 / 1 bytes per weight, "
-          f"{counts['trainable'] / 2**20:.0f} M weights); "
+          f"{counts['trainable'] / 1e6:.0f} M weights); "
           f"tokens/s counts part tokens ({cfg.n_parts} per step); load average at the end "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
 
