@@ -63,7 +63,9 @@ smallest acceptance among the rows, so it pays off at B = 1.
 each layer of a step is one C call per part slice (coordination input, FuseMLP, LayerNorms,
 attention over the KV cache, the matmuls over weights packed into contiguous column blocks, with
 bias, GELU and residual fused into them; bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
-float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16). fp32 native is
+float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; steps of
+``NATIVE_BF16_MAX_ROWS`` or more rows run torch's bf16 ops, so bf16 tokens can depend on the
+batch, as int8 tokens do). fp32 native is
 token-exact with the full recompute (logits within float32 rounding). ``"torch"`` is the torch-op
 path above; it is used where the kernels cannot run (no compiler, no AVX-512, int8, per-part
 layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
@@ -98,6 +100,10 @@ OFFICIAL_EMPTY_CODE = 1  # code id the official evaluation decodes for a length-
 PRECISIONS = ("fp32", "bf16", "int8")
 BACKENDS = ("native", "torch")
 BACKEND_ENV = "PARCO_SAMPLER_BACKEND"   # "native" (default: where the kernels build) or "torch"
+# From this many rows per step (batch x new positions) a native bf16 plan runs torch's bf16 ops: the
+# step is compute-bound there, and oneDNN's AMX kernels beat vdpbf16ps, which does no more multiply-adds
+# per cycle than fp32 FMAs on these CPUs (paper preset, B = 32, loaded machine: 0.43 vs 0.53 s/motion)
+NATIVE_BF16_MAX_ROWS = 16
 
 
 @dataclass
@@ -182,6 +188,7 @@ class DecodePlan:
             raise ValueError(f"the native backend cannot run this plan ({precision}, stacked={self.stacked}, "
                              f"kernels: {native.status()}); use backend='torch'")
         self.backend = backend
+        self._stacked_built = False
         if self.kernels is not None:
             self._pack_native(parts, precision)
         elif self.stacked:
@@ -202,64 +209,31 @@ class DecodePlan:
         self._per_part_built = True
 
     def _stack(self, parts, precision: str) -> None:
-        cfg = self.cfg
         wdt = torch.bfloat16 if precision == "bf16" else torch.float32
 
-        def lin(layers, dt=wdt):
-            w = torch.stack([m.weight.detach().t() for m in layers]).to(dt).contiguous()   # (P, in, out)
-            b = None if layers[0].bias is None else torch.stack([m.bias.detach().float() for m in layers])[:, None]
-            return w, b
+        def lin(w, b, dt=wdt):                                                   # w (P, in, out)
+            return w.to(dt).contiguous(), None if b is None else b.float()[:, None]
 
-        def ln(norms):
-            return (torch.stack([m.weight.detach() for m in norms])[:, None],
-                    torch.stack([m.bias.detach() for m in norms])[:, None], norms[0].eps)
+        def ln(w, b, eps):
+            return w[:, None], b[:, None], eps
 
-        self.s_blocks = []
-        for i in range(cfg.n_layers):
-            bl = [p.blocks[i] for p in parts]
-            self.s_blocks.append((ln([b.ln1 for b in bl]), lin([b.attn.qkv for b in bl]),
-                                  lin([b.attn.proj for b in bl]), ln([b.ln2 for b in bl]),
-                                  lin([b.mlp["fc"] for b in bl]), lin([b.mlp["proj"] for b in bl])))
-        self.s_coord = None
-        if cfg.fuse:
-            self.s_coord = [None] + [(ln([p.coord[str(i)].ln for p in parts]),
-                                      [lin([p.coord[str(i)].fuse[j] for p in parts])
-                                       for j in range(len(parts[0].coord[str(i)].fuse))])
-                                     for i in range(1, cfg.n_layers)]
-        self.s_ln_f = ln([p.ln_f for p in parts])
-        self.s_head = lin([p.head for p in parts], torch.float32)   # heads stay float32
-        P = cfg.n_parts
+        self.s_blocks, self.s_coord, self.s_ln_f, self.s_head = _stacked_weights(self.cfg, parts, lin, ln)
+        P = self.cfg.n_parts
         self.others = torch.tensor([[q for q in range(P) if q != p] for p in range(P)], device=self.pos.device)
+        self._stacked_built = True
 
     def _pack_native(self, parts, precision: str) -> None:
         """The stacked layout's weights packed for the native kernels (``parco.native``): the same
-        (P, in, out) matrices cut into contiguous column blocks; heads stay float32."""
-        cfg = self.cfg
+        (P, in, out) matrices cut into contiguous column blocks; LayerNorms as (P, d); heads float32."""
         wdt = torch.bfloat16 if precision == "bf16" else torch.float32
 
-        def lin(layers, dt=wdt):
-            w = torch.stack([m.weight.detach().t() for m in layers])                     # (P, in, out)
-            return native.pack(w, None if layers[0].bias is None else torch.stack([m.bias.detach() for m in layers]),
-                               dt)
+        def lin(w, b, dt=wdt):
+            return native.pack(w, b, dt)
 
-        def ln(norms):
-            return (torch.stack([m.weight.detach().float() for m in norms]).contiguous(),
-                    torch.stack([m.bias.detach().float() for m in norms]).contiguous(), float(norms[0].eps))
+        def ln(w, b, eps):
+            return w.float().contiguous(), b.float().contiguous(), float(eps)
 
-        self.n_blocks = []
-        for i in range(cfg.n_layers):
-            bl = [p.blocks[i] for p in parts]
-            self.n_blocks.append((ln([b.ln1 for b in bl]), lin([b.attn.qkv for b in bl]),
-                                  lin([b.attn.proj for b in bl]), ln([b.ln2 for b in bl]),
-                                  lin([b.mlp["fc"] for b in bl]), lin([b.mlp["proj"] for b in bl])))
-        self.n_coord = None
-        if cfg.fuse:
-            self.n_coord = [None] + [(ln([p.coord[str(i)].ln for p in parts]),
-                                      [lin([p.coord[str(i)].fuse[j] for p in parts])
-                                       for j in range(len(parts[0].coord[str(i)].fuse))])
-                                     for i in range(1, cfg.n_layers)]
-        self.n_ln_f = ln([p.ln_f for p in parts])
-        self.n_head = lin([p.head for p in parts], torch.float32)
+        self.n_blocks, self.n_coord, self.n_ln_f, self.n_head = _stacked_weights(self.cfg, parts, lin, ln)
         self._calls: dict = {}    # (layer, part slice) -> native.LayerArgs
 
     def new_cache(self, batch: int) -> list[torch.Tensor]:
@@ -350,7 +324,11 @@ class DecodePlan:
         workers = min(getattr(_LOCAL, "workers", 1), P)
         bounds = [round(g * P / workers) for g in range(workers + 1)]
         slices = [slice(bounds[g], bounds[g + 1]) for g in range(workers)]
-        if self.kernels is not None:   # one C call per layer and slice (native.Kernels.layer)
+        native_step = self.kernels is not None and not (self.precision == "bf16" and B * n >= NATIVE_BF16_MAX_ROWS)
+        if self.kernels is not None and not native_step and not self._stacked_built:
+            with torch.no_grad():      # a native bf16 plan's first many-row step (before the threads start)
+                self._stack(self._parts, self.precision)
+        if native_step:                # one C call per layer and slice (native.Kernels.layer)
             more = self.n_coord is not None and cfg.fuse_variant != "paper"
 
             def run_layer(i, sl, x, src):
@@ -548,6 +526,35 @@ def per_part_layout():
         yield
     finally:
         _LAYOUT.stacked = before
+
+
+def _stacked_weights(cfg, parts, lin, ln) -> tuple:
+    """Every layer's same-shaped part weights stacked over the parts: ``lin(w (P, in, out), b (P, out) | None,
+    [dtype])`` and ``ln(w (P, d), b (P, d), eps)`` arrange them for one layout. Returns (blocks per layer:
+    (ln1, qkv, proj, ln2, fc, fc2); coordination per layer (None for layer 0, or None without it):
+    (norm, [fuse...]); ln_f; head in float32)."""
+    def lin_of(layers, *dt):
+        w = torch.stack([m.weight.detach().t() for m in layers])
+        b = None if layers[0].bias is None else torch.stack([m.bias.detach() for m in layers])
+        return lin(w, b, *dt)
+
+    def ln_of(norms):
+        return ln(torch.stack([m.weight.detach() for m in norms]), torch.stack([m.bias.detach() for m in norms]),
+                  norms[0].eps)
+
+    blocks = []
+    for i in range(cfg.n_layers):
+        bl = [p.blocks[i] for p in parts]
+        blocks.append((ln_of([b.ln1 for b in bl]), lin_of([b.attn.qkv for b in bl]), lin_of([b.attn.proj for b in bl]),
+                       ln_of([b.ln2 for b in bl]), lin_of([b.mlp["fc"] for b in bl]),
+                       lin_of([b.mlp["proj"] for b in bl])))
+    coord = None
+    if cfg.fuse:
+        n_fuse = len(parts[0].coord["1"].fuse) if cfg.n_layers > 1 else 0
+        coord = [None] + [(ln_of([p.coord[str(i)].ln for p in parts]),
+                           [lin_of([p.coord[str(i)].fuse[j] for p in parts]) for j in range(n_fuse)])
+                          for i in range(1, cfg.n_layers)]
+    return blocks, coord, ln_of([p.ln_f for p in parts]), lin_of([p.head for p in parts], torch.float32)
 
 
 def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels) -> bool:

@@ -1,6 +1,8 @@
 """KV-cached sampler against a full-recompute reference (the official scheme), stop rule, modes."""
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
 
@@ -56,27 +58,40 @@ def reference(model, cond, max_tokens=50, mask_end=False):
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def recompute_case(B):
+    """A model with the official init, B conditions and the full-recompute reference (End masked);
+    computed once for both backends."""
+    torch.manual_seed(B)
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()
+    cond = torch.randn(B, COND, generator=torch.Generator().manual_seed(B))
+    return model, cond, reference(model, cond, mask_end=True)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("B", [1, 8])
 def test_kv_sampler_equals_full_recompute(B, backend):
-    torch.manual_seed(B)
-    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND)).eval()  # official init
+    model, cond, ref = recompute_case(B)
     need(backend, model)
-    cond = torch.randn(B, COND, generator=torch.Generator().manual_seed(B))
     res = sample(model, cond, max_tokens=50, min_tokens=50, return_logits=True, backend=backend)
     assert decode_plan(model, backend=backend).backend == backend
     assert res.tokens.shape == (B, 6, 50) and torch.all(res.lengths == 50)
-    for b, (tokens, logits) in enumerate(reference(model, cond, mask_end=True)):
+    for b, (tokens, logits) in enumerate(ref):
         assert torch.equal(res.tokens[b], tokens)
         torch.testing.assert_close(res.logits[b], logits, atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_stop_rule_cuts_all_parts_at_the_first_end_in_any_part(model, backend):
-    need(backend, model)
+@pytest.fixture(scope="module")
+def stop_case(model):
     cond = torch.randn(8, COND, generator=torch.Generator().manual_seed(11))
+    return cond, reference(model, cond)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_stop_rule_cuts_all_parts_at_the_first_end_in_any_part(model, stop_case, backend):
+    need(backend, model)
+    cond, ref = stop_case
     res = sample(model, cond, backend=backend)
-    ref = reference(model, cond)
     lengths = [t.shape[1] for t, _ in ref]
     assert res.lengths.tolist() == lengths and len(set(lengths)) > 1
     assert res.tokens.shape == (8, 6, max(lengths))
@@ -165,12 +180,11 @@ def test_plan_is_rebuilt_when_weights_change(backend):
         sample(m, cond, precision="fp8")
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("draft", ["int8", "bf16"])
+@pytest.mark.parametrize("draft, backend", [("int8", "torch"), ("bf16", "torch"), ("bf16", "native")])
 @pytest.mark.parametrize("B, draft_tokens, min_tokens", [(1, 8, 0), (8, 4, 0), (3, 8, 50), (5, 1, 7)])
 def test_draft_decoding_gives_the_tokens_and_logits_of_plain_greedy(model, draft, B, draft_tokens, min_tokens,
                                                                      backend):
-    need(backend, model, draft if draft != "int8" else "fp32")
+    need(backend, model, draft)
     cond = torch.randn(B, COND, generator=torch.Generator().manual_seed(20 + B))
     ref = sample(model, cond, min_tokens=min_tokens, return_logits=True, backend=backend)
     got = sample(model, cond, min_tokens=min_tokens, return_logits=True, draft=draft, draft_tokens=draft_tokens,

@@ -139,3 +139,24 @@ def test_native_sampler_equals_torch_on_the_config_variants(kernels, variant):
     assert decode_plan(model, backend="native").backend == "native"
     assert torch.equal(got.tokens, ref.tokens)
     torch.testing.assert_close(got.logits, ref.logits, atol=1e-5 * float(ref.logits.abs().max()), rtol=1e-5)
+
+
+def test_a_native_bf16_plan_runs_many_row_steps_on_torch_bf16(kernels):
+    """From NATIVE_BF16_MAX_ROWS rows a step is compute-bound and torch's bf16 ops (oneDNN) are the
+    faster; the plan builds the stacked torch weights then and gives the torch bf16 plan's logits."""
+    if not kernels.has_bf16:
+        pytest.skip("no AVX512-BF16")
+    from parco.sampling import NATIVE_BF16_MAX_ROWS
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
+    plan, ref = decode_plan(model, "bf16", "native"), decode_plan(model, "bf16", "torch")
+    B = NATIVE_BF16_MAX_ROWS
+    cond = torch.randn(B, 8, generator=torch.Generator().manual_seed(1))
+    tok = torch.randint(0, 10, (B, model.cfg.n_parts, 1), generator=torch.Generator().manual_seed(2))
+    outs = []
+    for p in (plan, ref):
+        cache = p.new_cache(B)
+        with torch.no_grad():
+            p.step(None, cond, cache, 0)
+            outs.append(p.step(tok, None, cache, 1))
+    assert plan._stacked_built and plan.backend == "native"
+    torch.testing.assert_close(outs[0], outs[1], atol=1e-6, rtol=0)
