@@ -104,6 +104,25 @@ static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K,
     case 26: FN(3, 2, __VA_ARGS__); break; case 33: FN(4, 1, __VA_ARGS__); break; \
     case 41: FN(5, 1, __VA_ARGS__); break; default: FN(6, 1, __VA_ARGS__); }
 
+/* The tiles of part p: row tiles of up to MR_MAX rows, S_OF_MR blocks per tile. With one row tile
+ * S blocks stream at once; with several, one block at a time serves every row tile (it stays in L2). */
+#define PART_TILES(TILE, XROW, LDX)                                                                     \
+    do {                                                                                               \
+        int group = M <= MR_MAX ? S_OF_MR[M] : 1;                                                      \
+        for (int c0 = 0; c0 < nb; c0 += group)                                                         \
+            for (int m0 = 0; m0 < M; m0 += MR_MAX) {                                                   \
+                int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;                                            \
+                size_t row = (size_t)p * M + m0;                                                       \
+                epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu}; \
+                for (int c = c0; c < c0 + group && c < nb;) {                                          \
+                    int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];                               \
+                    s = c0 + group - c < s ? c0 + group - c : s;                                       \
+                    DISPATCH(TILE, mr, s, K, XROW, LDX, wp + (size_t)K * NB * c, y + row * N, N, c * NB, N, &ep) \
+                    c += s;                                                                            \
+                }                                                                                      \
+            }                                                                                          \
+    } while (0)
+
 /* y (Ps, M, N) = epilogue(x (Ps, M, K) @ W_p); w: packed parts, wstride elements apart;
  * bias (Ps, N) or NULL; res (Ps, M, N) or NULL. */
 void parco_gemm_f32(int Ps, int M, int K, int N, const float *x, const float *w, long wstride,
@@ -111,20 +130,7 @@ void parco_gemm_f32(int Ps, int M, int K, int N, const float *x, const float *w,
     int nb = (N + NB - 1) / NB;
     for (int p = 0; p < Ps; p++) {
         const float *wp = w + (size_t)p * wstride;
-        /* one row tile: S blocks at a time; several: one block at a time for all row tiles (it stays in L2) */
-        int group = M <= MR_MAX ? S_OF_MR[M] : 1;
-        for (int c0 = 0; c0 < nb; c0 += group)
-        for (int m0 = 0; m0 < M; m0 += MR_MAX) {
-            int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;
-            size_t row = (size_t)p * M + m0;
-            epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu};
-            for (int c = c0; c < c0 + group && c < nb;) {
-                int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];
-                s = c0 + group - c < s ? c0 + group - c : s;
-                DISPATCH(tile_f32, mr, s, K, x + row * K, K, wp + (size_t)K * NB * c, y + row * N, N, c * NB, N, &ep)
-                c += s;
-            }
-        }
+        PART_TILES(tile_f32, x + row * K, K);
     }
 }
 
@@ -172,21 +178,7 @@ int parco_gemm_bf16(int Ps, int M, int K, int N, const float *x, const uint16_t 
         const float *xs = x + (size_t)p * M * K;
         for (size_t i = 0; i < need; i++) xbuf[i] = bf16_round(xs[i]);
         const uint16_t *wp = w + (size_t)p * wstride;
-        /* one row tile: S blocks at a time; several: one block at a time for all row tiles (it stays in L2) */
-        int group = M <= MR_MAX ? S_OF_MR[M] : 1;
-        for (int c0 = 0; c0 < nb; c0 += group)
-        for (int m0 = 0; m0 < M; m0 += MR_MAX) {
-            int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;
-            size_t row = (size_t)p * M + m0;
-            epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu};
-            for (int c = c0; c < c0 + group && c < nb;) {
-                int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];
-                s = c0 + group - c < s ? c0 + group - c : s;
-                DISPATCH(tile_bf16, mr, s, K, (const uint32_t *)(xbuf + (size_t)m0 * K), K / 2,
-                         wp + (size_t)K * NB * c, y + row * N, N, c * NB, N, &ep)
-                c += s;
-            }
-        }
+        PART_TILES(tile_bf16, (const uint32_t *)(xbuf + (size_t)m0 * K), K / 2);
     }
     return 0;
 }
