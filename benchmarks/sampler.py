@@ -171,8 +171,8 @@ def main() -> None:
         for name, kw, mb in modes:
             layout = kw.pop("layout", nullcontext)
             for backend in backends if layout is nullcontext else ["torch"]:
-                with layout():   # the backend that runs (native falls back to torch where it cannot)
-                    ran = decode_plan(model, kw.get("draft") or kw.get("precision", "fp32"), backend).backend
+                with layout():   # the ops that run (native falls back to torch where it cannot)
+                    ran = decode_plan(model, kw.get("draft") or kw.get("precision", "fp32"), backend).step_backend(B)
                 if (name, ran) in seen:
                     continue
                 seen.add((name, ran))

@@ -236,6 +236,13 @@ class DecodePlan:
         self.n_blocks, self.n_coord, self.n_ln_f, self.n_head = _stacked_weights(self.cfg, parts, lin, ln)
         self._calls: dict = {}    # (layer, part slice) -> native.LayerArgs
 
+    def step_backend(self, rows: int) -> str:
+        """The ops a dropout-free step of ``rows`` rows (batch x new positions) runs: ``"native"`` or
+        ``"torch"`` (a native bf16 plan from ``NATIVE_BF16_MAX_ROWS`` rows)."""
+        if self.kernels is None or (self.precision == "bf16" and rows >= NATIVE_BF16_MAX_ROWS):
+            return "torch"
+        return "native"
+
     def new_cache(self, batch: int) -> list[torch.Tensor]:
         """Keys and values per layer: ``(2, P, B, H, block_size, head_dim)`` float32, left
         uninitialised (a step writes positions ``pos..pos+n-1`` before attention reads ``..pos+n-1``)."""
@@ -324,7 +331,7 @@ class DecodePlan:
         workers = min(getattr(_LOCAL, "workers", 1), P)
         bounds = [round(g * P / workers) for g in range(workers + 1)]
         slices = [slice(bounds[g], bounds[g + 1]) for g in range(workers)]
-        native_step = self.kernels is not None and not (self.precision == "bf16" and B * n >= NATIVE_BF16_MAX_ROWS)
+        native_step = self.step_backend(B * n) == "native"
         if self.kernels is not None and not native_step and not self._stacked_built:
             with torch.no_grad():      # a native bf16 plan's first many-row step (before the threads start)
                 self._stack(self._parts, self.precision)

@@ -159,4 +159,5 @@ def test_a_native_bf16_plan_runs_many_row_steps_on_torch_bf16(kernels):
             p.step(None, cond, cache, 0)
             outs.append(p.step(tok, None, cache, 1))
     assert plan._stacked_built and plan.backend == "native"
+    assert plan.step_backend(B) == "torch" and plan.step_backend(B - 1) == "native"
     torch.testing.assert_close(outs[0], outs[1], atol=1e-6, rtol=0)
