@@ -54,7 +54,8 @@ static inline __m512 gelu16(__m512 v) {
 
 /* A tile is MR rows x S column blocks (4 vectors of 16 each): MR * S * 4 <= 24 accumulators. Few
  * rows run several blocks at once: S separate sequential streams keep more memory requests in
- * flight than one (measured on 2 Xeon cores: one row, 6 streams ~1.5x the bandwidth of 1). */
+ * flight than one (measured on 2 Xeon cores: one row, 6 streams ~1.5x the bandwidth of 1); a tile
+ * of one block prefetches the next block alongside (a second stream). */
 #define S_MAX 6
 static const int S_OF_MR[MR_MAX + 1] = {0, 6, 3, 2, 1, 1, 1};
 
@@ -86,6 +87,8 @@ static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K,
         for (int s = 0; s < S; s++) {
             __m512 wv[4];
             for (int v = 0; v < 4; v++) wv[v] = _mm512_loadu_ps(w + ((size_t)s * K + k) * NB + 16 * v);
+            if (S == 1)   /* a second stream: the next block's row k (paper weights, 8 rows: 98 -> 71 ms) */
+                for (int v = 0; v < 4; v++) _mm_prefetch((const char *)(w + ((size_t)K + k) * NB + 16 * v), _MM_HINT_T1);
             for (int r = 0; r < MR; r++) {
                 __m512 xb = _mm512_set1_ps(x[r * ldx + k]);
                 for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_fmadd_ps(xb, wv[v], acc[r][s][v]);
@@ -147,6 +150,9 @@ static inline __attribute__((always_inline)) void tile_bf16(int MR, int S, int K
             __m512bh wv[4];
             for (int v = 0; v < 4; v++)
                 wv[v] = (__m512bh)_mm512_loadu_si512((const void *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v));
+            if (S == 1)   /* a second stream, as in tile_f32 */
+                for (int v = 0; v < 4; v++)
+                    _mm_prefetch((const char *)(w + ((size_t)K + (size_t)kk * 2) * NB + 32 * v), _MM_HINT_T1);
             for (int r = 0; r < MR; r++) {
                 __m512bh xb = (__m512bh)_mm512_set1_epi32((int)xp[r * ldx + kk]);
                 for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_dpbf16_ps(acc[r][s][v], xb, wv[v]);
