@@ -36,7 +36,8 @@ part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side 
 any parameter changes (tensor identity, storage or in-place version), so training
 loops can call ``sample`` between optimiser steps. ``precision``:
 
-* ``"fp32"``: the model's own weights (no copy); token-exact with the full recompute.
+* ``"fp32"``: float32 weights (per-part layout: the model's own tensors; stacked and native plans
+  hold copies); token-exact with the full recompute.
 * ``"bf16"``: block and FuseMLP matmul weights stored in bfloat16 (half the bytes);
   activations, biases, LayerNorms, the KV cache, the condition projection and the
   heads stay float32.
@@ -57,16 +58,31 @@ from the verified argmax, which replaces it. The result is the plain greedy resu
 ``precision`` (logits equal up to float32 rounding). With B > 1 a round advances by the
 smallest acceptance among the rows, so it pays off at B = 1.
 
+**Backends.** A stacked fp32 / bf16 plan on the CPU runs on the ``"native"`` backend by default:
+``parco.native`` compiles C kernels at first use (gcc ``-O3 -march=native``, cached on disk) and
+each layer of a step is one C call per part slice (coordination input, FuseMLP, LayerNorms,
+attention over the KV cache, the matmuls over weights packed into contiguous column blocks, with
+bias, GELU and residual fused into them; bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
+float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; steps of
+``NATIVE_BF16_MAX_ROWS`` or more rows run torch's bf16 ops, so bf16 tokens can depend on the
+batch, as int8 tokens do). fp32 native is
+token-exact with the full recompute (logits within float32 rounding). ``"torch"`` is the torch-op
+path above; it is used where the kernels cannot run (no compiler, no AVX-512, int8, per-part
+layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
+(``resolve_backend``; ``DecodePlan.backend`` says which ran).
+
 **Threads.** On the CPU one small matrix-vector product runs on one core (MKL does not
 split a 0.3-4 MB matrix), so the parts of every layer are split over
 ``torch.get_num_threads()`` Python threads (stacked layout: contiguous part slices, one
 batched op per slice), each running its ops with one intra-op thread
-(the ops release the GIL); same ops, same results. ``torch.get_num_threads()`` is restored
+(the ops and the native kernels' ctypes calls release the GIL); same ops, same results.
+``torch.get_num_threads()`` is restored
 afterwards. Not with dropout on (the masks would be drawn in thread order), and not for
 int8 steps of fewer than 8 rows (one thread is faster there).
 """
 from __future__ import annotations
 
+import os
 import threading
 import warnings
 import weakref
@@ -77,10 +93,17 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from parco import native
 from parco.transformer import ParCoTransformer
 
 OFFICIAL_EMPTY_CODE = 1  # code id the official evaluation decodes for a length-0 sample
 PRECISIONS = ("fp32", "bf16", "int8")
+BACKENDS = ("native", "torch")
+BACKEND_ENV = "PARCO_SAMPLER_BACKEND"   # "native" (default: where the kernels build) or "torch"
+# From this many rows per step (batch x new positions) a native bf16 plan runs torch's bf16 ops: the
+# step is compute-bound there, and oneDNN's AMX kernels beat vdpbf16ps, which does no more multiply-adds
+# per cycle than fp32 FMAs on these CPUs (paper preset, B = 32, loaded machine: 0.43 vs 0.53 s/motion)
+NATIVE_BF16_MAX_ROWS = 16
 
 
 @dataclass
@@ -135,7 +158,8 @@ def _ln(norm: torch.nn.LayerNorm):
 class DecodePlan:
     """The weights of one model arranged for one-position KV-cached steps in one precision."""
 
-    def __init__(self, model: ParCoTransformer, precision: str = "fp32", stacked: bool | None = None):
+    def __init__(self, model: ParCoTransformer, precision: str = "fp32", stacked: bool | None = None,
+                 backend: str = "torch"):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if precision == "int8" and model.pos_table.device.type != "cpu":
@@ -157,7 +181,17 @@ class DecodePlan:
         # so a layer runs as one batched matmul per weight and one LayerNorm / GELU / attention call
         # over the (P, rows, d) activations (int8 has no batched fbgemm kernel: per part)
         self.stacked = precision != "int8" if stacked is None else (stacked and precision != "int8")
-        if self.stacked:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.kernels = native.kernels() if backend == "native" else None
+        if backend == "native" and not _native_fits(model, precision, self.stacked, self.kernels):
+            raise ValueError(f"the native backend cannot run this plan ({precision}, stacked={self.stacked}, "
+                             f"kernels: {native.status()}); use backend='torch'")
+        self.backend = backend
+        self._stacked_built = False
+        if self.kernels is not None:
+            self._pack_native(parts, precision)
+        elif self.stacked:
             self._stack(parts, precision)
         else:
             self._build_per_part()
@@ -175,34 +209,39 @@ class DecodePlan:
         self._per_part_built = True
 
     def _stack(self, parts, precision: str) -> None:
-        cfg = self.cfg
         wdt = torch.bfloat16 if precision == "bf16" else torch.float32
 
-        def lin(layers, dt=wdt):
-            w = torch.stack([m.weight.detach().t() for m in layers]).to(dt).contiguous()   # (P, in, out)
-            b = None if layers[0].bias is None else torch.stack([m.bias.detach().float() for m in layers])[:, None]
-            return w, b
+        def lin(w, b, dt=wdt):                                                   # w (P, in, out)
+            return w.to(dt).contiguous(), None if b is None else b.float()[:, None]
 
-        def ln(norms):
-            return (torch.stack([m.weight.detach() for m in norms])[:, None],
-                    torch.stack([m.bias.detach() for m in norms])[:, None], norms[0].eps)
+        def ln(w, b, eps):
+            return w[:, None], b[:, None], eps
 
-        self.s_blocks = []
-        for i in range(cfg.n_layers):
-            bl = [p.blocks[i] for p in parts]
-            self.s_blocks.append((ln([b.ln1 for b in bl]), lin([b.attn.qkv for b in bl]),
-                                  lin([b.attn.proj for b in bl]), ln([b.ln2 for b in bl]),
-                                  lin([b.mlp["fc"] for b in bl]), lin([b.mlp["proj"] for b in bl])))
-        self.s_coord = None
-        if cfg.fuse:
-            self.s_coord = [None] + [(ln([p.coord[str(i)].ln for p in parts]),
-                                      [lin([p.coord[str(i)].fuse[j] for p in parts])
-                                       for j in range(len(parts[0].coord[str(i)].fuse))])
-                                     for i in range(1, cfg.n_layers)]
-        self.s_ln_f = ln([p.ln_f for p in parts])
-        self.s_head = lin([p.head for p in parts], torch.float32)   # heads stay float32
-        P = cfg.n_parts
+        self.s_blocks, self.s_coord, self.s_ln_f, self.s_head = _stacked_weights(self.cfg, parts, lin, ln)
+        P = self.cfg.n_parts
         self.others = torch.tensor([[q for q in range(P) if q != p] for p in range(P)], device=self.pos.device)
+        self._stacked_built = True
+
+    def _pack_native(self, parts, precision: str) -> None:
+        """The stacked layout's weights packed for the native kernels (``parco.native``): the same
+        (P, in, out) matrices cut into contiguous column blocks; LayerNorms as (P, d); heads float32."""
+        wdt = torch.bfloat16 if precision == "bf16" else torch.float32
+
+        def lin(w, b, dt=wdt):
+            return native.pack(w, b, dt)
+
+        def ln(w, b, eps):
+            return w.float().contiguous(), b.float().contiguous(), float(eps)
+
+        self.n_blocks, self.n_coord, self.n_ln_f, self.n_head = _stacked_weights(self.cfg, parts, lin, ln)
+        self._calls: dict = {}    # (layer, part slice) -> native.LayerArgs
+
+    def step_backend(self, rows: int) -> str:
+        """The ops a dropout-free step of ``rows`` rows (batch x new positions) runs: ``"native"`` or
+        ``"torch"`` (a native bf16 plan from ``NATIVE_BF16_MAX_ROWS`` rows)."""
+        if self.kernels is None or (self.precision == "bf16" and rows >= NATIVE_BF16_MAX_ROWS):
+            return "torch"
+        return "native"
 
     def new_cache(self, batch: int) -> list[torch.Tensor]:
         """Keys and values per layer: ``(2, P, B, H, block_size, head_dim)`` float32, left
@@ -215,7 +254,7 @@ class DecodePlan:
     def keep(cache: list[torch.Tensor], rows: torch.Tensor) -> None:
         """Keep only the batch rows where ``rows`` (B,) bool is set."""
         for i, kv in enumerate(cache):
-            cache[i] = kv[:, :, rows]
+            cache[i] = kv[:, :, rows].contiguous()   # (the native kernels index it as contiguous)
 
     def step(self, tok: torch.Tensor | None, cond: torch.Tensor | None, cache, pos: int,
              dropout: float = 0.0) -> torch.Tensor:
@@ -288,21 +327,36 @@ class DecodePlan:
 
     def _step_stacked(self, x: torch.Tensor, B: int, n: int, pos: int, mask, cache) -> torch.Tensor:
         cfg = self.cfg
-        P = cfg.n_parts
+        P, last = cfg.n_parts, cfg.n_layers - 1
         workers = min(getattr(_LOCAL, "workers", 1), P)
         bounds = [round(g * P / workers) for g in range(workers + 1)]
         slices = [slice(bounds[g], bounds[g + 1]) for g in range(workers)]
-        src = self._src_stacked(x, 1, slice(None))
+        native_step = self.step_backend(B * n) == "native"
+        if self.kernels is not None and not native_step and not self._stacked_built:
+            with torch.no_grad():      # a native bf16 plan's first many-row step (before the threads start)
+                self._stack(self._parts, self.precision)
+        if native_step:                # one C call per layer and slice (native.Kernels.layer)
+            more = self.n_coord is not None and cfg.fuse_variant != "paper"
+
+            def run_layer(i, sl, x, src):
+                y, nxt = self.kernels.layer(self._layer_call(i, sl), x, src, cache[i], B, n, pos, more and i < last)
+                if i == last:
+                    return self._head_native(y, sl), None
+                return y, nxt if nxt is not None else self._src_native(y, i + 1, sl)
+            src = self._src_native(x, 1, slice(0, P))
+        else:
+            def run_layer(i, sl, x, src):
+                y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
+                if i == last:
+                    return self._head_stacked(y, sl), None
+                return y, self._src_stacked(y, i + 1, sl)
+            src = self._src_stacked(x, 1, slice(0, P))
         for i in range(cfg.n_layers):
             outs: list = [None] * workers
 
             def run(g, i=i, x=x, src=src):
                 sl = slices[g]
-                y = self._layer_stacked(i, sl, x[sl] if workers > 1 else x, src, B, n, pos, mask, cache)
-                if i + 1 < cfg.n_layers:
-                    outs[g] = (y, self._src_stacked(y, i + 1, sl))
-                else:
-                    outs[g] = (self._mm(self._lns(y, self.s_ln_f, sl), self.s_head, sl), None)
+                outs[g] = run_layer(i, sl, x[sl] if workers > 1 else x, src)
 
             if workers > 1:
                 futures = [_POOL.submit(run, g) for g in range(1, workers)]
@@ -315,6 +369,9 @@ class DecodePlan:
                 run(0)
                 x, src = outs[0]
         return x.view(P, B, n, -1).transpose(0, 1)
+
+    def _head_stacked(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
+        return self._mm(self._lns(x, self.s_ln_f, sl), self.s_head, sl)
 
     def _layer_stacked(self, i: int, sl: slice, x: torch.Tensor, src, B: int, n: int, pos: int,
                        mask, cache) -> torch.Tensor:
@@ -342,6 +399,33 @@ class DecodePlan:
         x = x + y
         y = self._mm(F.gelu(self._mm(self._lns(x, ln2, sl), fc, sl)), fc2, sl)
         return x + y
+
+    # ----- native kernels: the stacked layout's ops, one C call per layer over the parts ``sl`` ---
+    def _layer_call(self, i: int, sl: slice):
+        """The fixed arguments of layer i over the parts ``sl`` (built once per plan and slice)."""
+        key = (i, sl.start, sl.stop)
+        a = self._calls.get(key)
+        if a is None:
+            cfg = self.cfg
+            nxt = None
+            if self.n_coord is not None and i + 1 < cfg.n_layers and cfg.fuse_variant != "paper":
+                nxt = self.n_coord[i + 1][0]
+            a = self._calls[key] = native.layer_args(
+                cfg.n_parts, sl.start, sl.stop - sl.start, cfg.n_heads, self.n_blocks[i],
+                self.n_coord[i] if i and self.n_coord is not None else None, nxt, cfg.alpha,
+                cfg.fuse_variant == "paper")
+        return a
+
+    def _src_native(self, x: torch.Tensor, layer: int, sl: slice) -> torch.Tensor | None:
+        if self.n_coord is None or layer >= self.cfg.n_layers:
+            return None
+        if self.cfg.fuse_variant == "paper":
+            return x
+        return self.kernels.layernorm(x, *self.n_coord[layer][0], sl.start)
+
+    def _head_native(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
+        k = self.kernels
+        return k.gemm(k.layernorm(x, *self.n_ln_f, sl.start), self.n_head, sl.start)
 
     def _coord_input(self, x: torch.Tensor, layer: int, p: int) -> torch.Tensor | None:
         """What part p contributes to the coordination before ``layer``: its normalised stream
@@ -451,15 +535,69 @@ def per_part_layout():
         _LAYOUT.stacked = before
 
 
-def decode_plan(model: ParCoTransformer, precision: str = "fp32") -> DecodePlan:
-    """The cached plan of ``model`` in ``precision`` (rebuilt when a parameter changed)."""
+def _stacked_weights(cfg, parts, lin, ln) -> tuple:
+    """Every layer's same-shaped part weights stacked over the parts: ``lin(w (P, in, out), b (P, out) | None,
+    [dtype])`` and ``ln(w (P, d), b (P, d), eps)`` arrange them for one layout. Returns (blocks per layer:
+    (ln1, qkv, proj, ln2, fc, fc2); coordination per layer (None for layer 0, or None without it):
+    (norm, [fuse...]); ln_f; head in float32)."""
+    def lin_of(layers, *dt):
+        w = torch.stack([m.weight.detach().t() for m in layers])
+        b = None if layers[0].bias is None else torch.stack([m.bias.detach() for m in layers])
+        return lin(w, b, *dt)
+
+    def ln_of(norms):
+        return ln(torch.stack([m.weight.detach() for m in norms]), torch.stack([m.bias.detach() for m in norms]),
+                  norms[0].eps)
+
+    blocks = []
+    for i in range(cfg.n_layers):
+        bl = [p.blocks[i] for p in parts]
+        blocks.append((ln_of([b.ln1 for b in bl]), lin_of([b.attn.qkv for b in bl]), lin_of([b.attn.proj for b in bl]),
+                       ln_of([b.ln2 for b in bl]), lin_of([b.mlp["fc"] for b in bl]),
+                       lin_of([b.mlp["proj"] for b in bl])))
+    coord = None
+    if cfg.fuse:
+        n_fuse = len(parts[0].coord["1"].fuse) if cfg.n_layers > 1 else 0
+        coord = [None] + [(ln_of([p.coord[str(i)].ln for p in parts]),
+                           [lin_of([p.coord[str(i)].fuse[j] for p in parts]) for j in range(n_fuse)])
+                          for i in range(1, cfg.n_layers)]
+    return blocks, coord, ln_of([p.ln_f for p in parts]), lin_of([p.head for p in parts], torch.float32)
+
+
+def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels) -> bool:
+    """Whether the native kernels can run a plan: stacked fp32 / bf16 (on a CPU with AVX512-BF16),
+    float32 weights on the CPU, even widths (bf16 pairs)."""
+    return (kernels is not None and stacked and precision in ("fp32", "bf16")
+            and (precision == "fp32" or kernels.has_bf16) and model.pos_table.device.type == "cpu"
+            and all(p.dtype == torch.float32 for p in model.parameters()) and model.cfg.d_model % 2 == 0)
+
+
+def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> str:
+    """The backend a plan of ``model`` in ``precision`` uses: ``backend`` (default ``$PARCO_SAMPLER_BACKEND``,
+    else ``"native"``), or ``"torch"`` where the native kernels cannot run it (no compiler, no AVX-512,
+    int8, per-part layout, not on the CPU; ``parco.native.status()`` says why)."""
+    want = backend if backend is not None else (os.environ.get(BACKEND_ENV, "").strip().lower() or "native")
+    if want not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {want!r} (argument or ${BACKEND_ENV})")
+    if want == "torch" or precision not in ("fp32", "bf16") or model.pos_table.device.type != "cpu":
+        return "torch"   # (no kernel build for a plan they could not run)
+    stacked = getattr(_LAYOUT, "stacked", True)
+    return "native" if _native_fits(model, precision, stacked, native.kernels()) else "torch"
+
+
+def decode_plan(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> DecodePlan:
+    """The cached plan of ``model`` in ``precision`` (rebuilt when a parameter changed) on ``backend``
+    (see ``resolve_backend``)."""
     plans = _PLANS.setdefault(model, {})
     sig = _signature(model)
     stacked = getattr(_LAYOUT, "stacked", True)
-    entry = plans.get((precision, stacked))
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    backend = resolve_backend(model, precision, backend)
+    entry = plans.get((precision, stacked, backend))
     if entry is None or entry[0] != sig:
         with torch.no_grad():
-            plans[(precision, stacked)] = entry = (sig, DecodePlan(model, precision, stacked))
+            plans[(precision, stacked, backend)] = entry = (sig, DecodePlan(model, precision, stacked, backend))
     return entry[1]
 
 
@@ -516,7 +654,8 @@ def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, tem
 def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, top_k: int | None = None,
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
-           draft: str | None = None, draft_tokens: int = 8, stop: str = "any") -> SampleResult:
+           draft: str | None = None, draft_tokens: int = 8, stop: str = "any",
+           backend: str | None = None) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -529,6 +668,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     ``stop``: ``"any"`` (official, default) or ``"mean"`` (opt-in, one End decision per step from the
     part-averaged End probability; see :func:`_choose_mean_stop`; not with ``draft``). Before ``min_tokens``
     both rules draw the same numbers, so a fixed length (``min_tokens == max_tokens``) gives the same tokens.
+    ``backend``: ``"native"`` (default where the kernels build) or ``"torch"`` (see ``resolve_backend``).
     """
     cfg = model.cfg
     if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
@@ -545,15 +685,15 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     with parallel:
         if draft is not None:
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
-                                      return_logits, greedy)
+                                      return_logits, greedy, backend)
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision, stop)
+                       return_logits, precision, stop, backend)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any"):
+            stop="any", backend=None):
     cfg = model.cfg
-    plan = decode_plan(model, precision)
+    plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
     cache = plan.new_cache(B)
@@ -588,7 +728,8 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
 
 
 def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: str, draft: str, draft_tokens: int,
-                       max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool) -> SampleResult:
+                       max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool,
+                       backend: str | None = None) -> SampleResult:
     """Greedy decoding verified in ``precision`` with proposals from the ``draft`` precision.
 
     Invariant at the top of a round: token k of every running row is decided, and both caches
@@ -607,7 +748,7 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         raise ValueError(f"draft must be a precision of {PRECISIONS} other than {precision!r}, got {draft!r}")
     if draft_tokens < 1:
         raise ValueError(f"draft_tokens must be >= 1, got {draft_tokens}")
-    verify, propose = decode_plan(model, precision), decode_plan(model, draft)
+    verify, propose = decode_plan(model, precision, backend), decode_plan(model, draft, backend)
     B, P, dev, end = cond.shape[0], cfg.n_parts, cond.device, cfg.end_id
     cache_v, cache_d = verify.new_cache(B), propose.new_cache(B)
     lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
@@ -663,5 +804,5 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
 
 
-__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "per_part_layout", "PRECISIONS",
-           "OFFICIAL_EMPTY_CODE"]
+__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "PRECISIONS",
+           "BACKENDS", "BACKEND_ENV", "OFFICIAL_EMPTY_CODE"]
