@@ -57,6 +57,14 @@ static inline __m512 gelu16(__m512 v) {
  * flight than one (measured on 2 Xeon cores: one row, 6 streams ~1.5x the bandwidth of 1); a tile
  * of one block prefetches the next block alongside (a second stream). */
 #define S_MAX 6
+/* bf16 only: each stream of a multi-block tile also prefetches PF_AHEAD bytes ahead of its loads
+ * (one row, paper weights, 2 threads: matmuls ~22-23 -> ~17.5-19 ms per step, 14-15 -> 17-19 GB/s;
+ * a plain 2-thread read loop reaches ~20 GB/s on the same machine). The same prefetch in tile_f32
+ * gained nothing (it is at that ceiling already). The loops over s and r are unrolled explicitly:
+ * without it gcc kept the one-row 5- and 6-block tiles' accumulators on the stack (a load and a
+ * store around every vdpbf16ps / vfmadd). */
+#define PF_AHEAD 2048
+#define UNROLL _Pragma("GCC unroll 8")
 static const int S_OF_MR[MR_MAX + 1] = {0, 6, 3, 2, 1, 1, 1};
 
 static inline __attribute__((always_inline)) void store_block(int MR, __m512 acc[MR_MAX][S_MAX][4], int s,
@@ -80,16 +88,16 @@ static inline __attribute__((always_inline)) void store_block(int MR, __m512 acc
 static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K, const float *x, long ldx,
         const float *w, float *y, long ldy, int c0, int N, const epilogue *ep) {
     __m512 acc[MR_MAX][S_MAX][4];
-    for (int r = 0; r < MR; r++)
+    UNROLL for (int r = 0; r < MR; r++)
         for (int s = 0; s < S; s++)
             for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_ps();
     for (int k = 0; k < K; k++)
-        for (int s = 0; s < S; s++) {
+        UNROLL for (int s = 0; s < S; s++) {
             __m512 wv[4];
             for (int v = 0; v < 4; v++) wv[v] = _mm512_loadu_ps(w + ((size_t)s * K + k) * NB + 16 * v);
             if (S == 1)   /* a second stream: the next block's row k (paper weights, 8 rows: 98 -> 71 ms) */
                 for (int v = 0; v < 4; v++) _mm_prefetch((const char *)(w + ((size_t)K + k) * NB + 16 * v), _MM_HINT_T1);
-            for (int r = 0; r < MR; r++) {
+            UNROLL for (int r = 0; r < MR; r++) {
                 __m512 xb = _mm512_set1_ps(x[r * ldx + k]);
                 for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_fmadd_ps(xb, wv[v], acc[r][s][v]);
             }
@@ -142,18 +150,22 @@ void parco_gemm_f32(int Ps, int M, int K, int N, const float *x, const float *w,
 static inline __attribute__((always_inline)) void tile_bf16(int MR, int S, int K, const uint32_t *xp, long ldx,
         const uint16_t *w, float *y, long ldy, int c0, int N, const epilogue *ep) {
     __m512 acc[MR_MAX][S_MAX][4];
-    for (int r = 0; r < MR; r++)
+    UNROLL for (int r = 0; r < MR; r++)
         for (int s = 0; s < S; s++)
             for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_ps();
     for (int kk = 0; kk < K / 2; kk++)
-        for (int s = 0; s < S; s++) {
+        UNROLL for (int s = 0; s < S; s++) {
             __m512bh wv[4];
             for (int v = 0; v < 4; v++)
                 wv[v] = (__m512bh)_mm512_loadu_si512((const void *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v));
             if (S == 1)   /* a second stream, as in tile_f32 */
                 for (int v = 0; v < 4; v++)
                     _mm_prefetch((const char *)(w + ((size_t)K + (size_t)kk * 2) * NB + 32 * v), _MM_HINT_T1);
-            for (int r = 0; r < MR; r++) {
+            else          /* several streams: each prefetches ahead of its own loads */
+                for (int v = 0; v < 4; v++)
+                    _mm_prefetch((const char *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v) + PF_AHEAD,
+                                 _MM_HINT_T0);
+            UNROLL for (int r = 0; r < MR; r++) {
                 __m512bh xb = (__m512bh)_mm512_set1_epi32((int)xp[r * ldx + kk]);
                 for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_dpbf16_ps(acc[r][s][v], xb, wv[v]);
             }
