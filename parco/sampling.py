@@ -606,6 +606,14 @@ def _choose(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: 
     """``(B, P, K+1)`` logits -> ``(B, P)`` ids."""
     if greedy:
         return logits.argmax(dim=-1)
+    z = _tempered(logits, top_k, temperature)
+    probs = torch.softmax(z, dim=-1).reshape(-1, z.shape[-1])
+    return torch.multinomial(probs, 1, generator=generator).view(z.shape[:-1])
+
+
+def _tempered(logits: torch.Tensor, top_k: int | None, temperature: float) -> torch.Tensor:
+    """The logits categorical sampling draws from: divided by ``temperature``, all but the ``top_k``
+    largest set to -inf."""
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0 for categorical sampling, got {temperature}")
     z = logits / temperature
@@ -614,8 +622,7 @@ def _choose(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: 
             raise ValueError(f"top_k must be >= 1, got {top_k}")
         kth = torch.topk(z, min(top_k, z.shape[-1]), dim=-1).values[..., -1:]
         z = z.masked_fill(z < kth, float("-inf"))
-    probs = torch.softmax(z, dim=-1).reshape(-1, z.shape[-1])
-    return torch.multinomial(probs, 1, generator=generator).view(z.shape[:-1])
+    return z
 
 
 def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: float,
@@ -637,14 +644,7 @@ def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, tem
         stop = q[..., end].mean(dim=1) > q.masked_fill(torch.isinf(codes), 0.0).amax(dim=-1).mean(dim=1)
         tok = codes.argmax(dim=-1)
     else:
-        if temperature <= 0:
-            raise ValueError(f"temperature must be > 0 for categorical sampling, got {temperature}")
-        z = logits / temperature
-        if top_k is not None:
-            if top_k < 1:
-                raise ValueError(f"top_k must be >= 1, got {top_k}")
-            z = z.masked_fill(z < torch.topk(z, min(top_k, z.shape[-1]), dim=-1).values[..., -1:], float("-inf"))
-        e = torch.softmax(z, dim=-1)[..., end].mean(dim=1)
+        e = torch.softmax(_tempered(logits, top_k, temperature), dim=-1)[..., end].mean(dim=1)
         stop = torch.rand(e.shape, generator=generator, device=e.device) < e
         tok = _choose(codes, False, top_k, temperature, generator)
     return tok.masked_fill(stop[:, None], end)
