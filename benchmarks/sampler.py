@@ -9,7 +9,8 @@ whether the greedy tokens equal the fp32 reference's. "CPU s" is process CPU tim
 threads), less sensitive to other load than wall time.
 
     python benchmarks/sampler.py [--threads 2] [--repeats 3] [--batches 1,32] [--drafts int8,bf16]
-                                 [--backends native,torch] [--quick] [--per-part] [--module-reference]
+                                 [--draft-tokens 8,32] [--backends native,torch] [--quick] [--per-part]
+                                 [--module-reference]
 
 **The reference** (the speed-ups divide its time): ``full recompute fp32 (stacked)``, the
 whole prefix through the torch stacked plan at every step (one batched matmul per weight
@@ -20,8 +21,8 @@ as slow; ``--module-reference`` adds that row too, with its own speed-up column 
 Modes (``parco.sampling.sample``), each on every backend of ``--backends`` (``native``: the C
 kernels of ``parco.native``; ``torch``: torch ops): ``KV cache fp32|bf16|int8`` (weights in
 that precision; int8 is torch only) and ``KV fp32, X draft`` (greedy draft decoding: X
-proposes up to 8 tokens, one fp32 pass verifies them, so the tokens are the fp32 ones by
-construction). ``--per-part`` adds ``KV fp32|bf16 per-part plan``: the torch plan layout
+proposes up to 8 tokens (``--draft-tokens``: other lengths, rows ``k=N``), one fp32 pass
+verifies them, so the tokens are the fp32 ones by construction). ``--per-part`` adds ``KV fp32|bf16 per-part plan``: the torch plan layout
 before the stacked one (``per_part_layout``). The "backend" column is the one that ran.
 
 ``--quick`` uses the small preset (for a smoke test). Timings are wall-clock medians
@@ -125,6 +126,8 @@ def main() -> None:
     ap.add_argument("--per-part", action="store_true",
                     help="also time the per-part plan layout (the one before the stacked plan) in the same run")
     ap.add_argument("--drafts", default="int8,bf16", help="draft precisions for fp32-verified draft decoding ('' = none)")
+    ap.add_argument("--draft-tokens", default="8",
+                    help="comma-separated draft lengths (tokens proposed per fp32 verify pass) to time")
     ap.add_argument("--backends", default="native,torch", help="sampler backends to time side by side")
     ap.add_argument("--module-reference", action="store_true",
                     help="also time the full recompute through the per-part modules (the official code's structure)")
@@ -165,8 +168,10 @@ def main() -> None:
         if args.per_part:   # the layout before the stacked one, same run
             modes[:0] = [(f"KV {p} per-part plan", {"precision": p, "layout": per_part_layout},
                           f"{weight_mb_per_step(model, p):.0f}") for p in ("fp32", "bf16")]
-        modes += [(f"KV fp32, {d} draft", {"draft": d}, f"{weight_mb_per_step(model, d):.0f}+fp32/pass")
-                  for d in args.drafts.split(",") if d and B == 1]   # a B = 1 mode (see parco.sampling)
+        lengths = [int(k) for k in args.draft_tokens.split(",") if k]
+        modes += [(f"KV fp32, {d} draft" + (f" k={k}" if lengths != [8] else ""), {"draft": d, "draft_tokens": k},
+                   f"{weight_mb_per_step(model, d):.0f}+fp32/pass")
+                  for d in args.drafts.split(",") if d and B == 1 for k in lengths]   # a B = 1 mode (parco.sampling)
         seen = set()
         for name, kw, mb in modes:
             layout = kw.pop("layout", nullcontext)
