@@ -18,7 +18,9 @@ import numpy as np
 from parco.contract import load_npz, save_npz, scalar
 from parco.errors import ContractError
 
-SCHEMA = "JointTrajectory/1"
+SCHEMA = "JointTrajectory/2"      # /2 added the optional ``q_planned``
+SCHEMA_V1 = "JointTrajectory/1"   # still read: a /1 file is a /2 file without ``q_planned``
+_HASH_TAG = "JointTrajectory/1"   # fixed prefix of ``content_hash``: old files and reports keep their hashes
 
 # Per-frame solver status codes (``status`` field).
 STATUS_OK = 0           # solved to tolerance
@@ -37,7 +39,8 @@ class JointTrajectory:
         robot: robot name (the MJCF model name).
         model_hash: sha256 hex of the robot model file the trajectory was solved for.
         joint_names: (n,) names of the actuated hinge joints, in column order of ``q``.
-        q: (T, n) joint angles [rad].
+        q: (T, n) joint angles [rad]: the commanded servo targets (what hardware streams and the
+            dynamic playback commands).
         base_pos: (T, 3) floating-base position in the world [m].
         base_quat: (T, 4) floating-base orientation, (w, x, y, z), unit norm.
         fps: frame rate [Hz].
@@ -46,6 +49,9 @@ class JointTrajectory:
         reference: optional (T, K, 3) human keypoints scaled into the robot world frame [m].
         reference_names: (K,) names of those keypoints (SMPL-22 joint names).
         text: the prompt the motion came from, if any.
+        q_planned: optional (T, n) planned (IK) joint angles [rad] before the servo feed-forward that
+            ``q`` adds (``retarget.compliance``); None when ``q`` is the plan. ``planned_q`` returns
+            whichever holds the pose the robot is meant to take.
     """
 
     robot: str
@@ -60,6 +66,7 @@ class JointTrajectory:
     reference: np.ndarray | None = None
     reference_names: tuple[str, ...] = ()
     text: str = ""
+    q_planned: np.ndarray | None = None
     _path: str = field(default="<memory>", repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -104,6 +111,15 @@ class JointTrajectory:
                                            f"{len(self.reference_names)}, 3)")
             object.__setattr__(self, "reference", ref)
         object.__setattr__(self, "reference_names", tuple(str(n) for n in self.reference_names))
+        if self.q_planned is not None:
+            qp = np.asarray(self.q_planned, dtype=np.float64)
+            if qp.shape != q.shape:
+                raise ContractError(where, f"q_planned has shape {qp.shape}, expected {q.shape} like q "
+                                           f"(the same frames and joints), or leave it out")
+            if not np.isfinite(qp).all():
+                bad = np.flatnonzero(~np.isfinite(qp).all(axis=1))
+                raise ContractError(where, f"q_planned contains NaN/inf at frames {bad[:5].tolist()}")
+            object.__setattr__(self, "q_planned", qp)
 
     @property
     def n_frames(self) -> int:
@@ -113,11 +129,22 @@ class JointTrajectory:
     def duration_s(self) -> float:
         return self.n_frames / self.fps
 
+    @property
+    def planned_q(self) -> np.ndarray:
+        """(T, n) the planned pose [rad]: ``q_planned`` when stored, else ``q``."""
+        return self.q if self.q_planned is None else self.q_planned
+
     def content_hash(self) -> str:
-        """sha256 over robot, joint names, fps and the motion arrays (stable across save/load)."""
+        """sha256 over robot, joint names, fps and the motion arrays (stable across save/load).
+
+        ``q_planned`` counts when present; without it the hash is the one a /1 file had.
+        """
         h = hashlib.sha256()
-        h.update(f"{SCHEMA}|{self.robot}|{self.model_hash}|{','.join(self.joint_names)}|{self.fps!r}".encode())
-        for arr in (self.q, self.base_pos, self.base_quat):
+        h.update(f"{_HASH_TAG}|{self.robot}|{self.model_hash}|{','.join(self.joint_names)}|{self.fps!r}".encode())
+        arrays = (self.q, self.base_pos, self.base_quat) + (() if self.q_planned is None else (self.q_planned,))
+        for i, arr in enumerate(arrays):
+            if i == 3:
+                h.update(b"|q_planned")
             h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
         return h.hexdigest()
 
@@ -128,11 +155,19 @@ class JointTrajectory:
             "base_pos": self.base_pos, "base_quat": self.base_quat, "fps": self.fps,
             "status": self.status, "residual": self.residual, "reference": self.reference,
             "reference_names": np.asarray(self.reference_names, dtype=str), "text": self.text,
+            "q_planned": self.q_planned,
         })
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "JointTrajectory":
-        data = load_npz(path, SCHEMA)
+        try:
+            data = load_npz(path, SCHEMA)
+        except ContractError as exc:
+            try:
+                data = load_npz(path, SCHEMA_V1)
+            except ContractError:
+                raise ContractError(path, f"{str(exc)[len(exc.path) + 2:]} (or the older {SCHEMA_V1!r})") from None
+            data.pop("q_planned", None)     # not part of /1
         for key in ("q", "base_pos", "base_quat", "joint_names"):
             if key not in data:
                 raise ContractError(path, f"missing field {key!r}")
@@ -142,5 +177,5 @@ class JointTrajectory:
             base_quat=data["base_quat"], fps=scalar(data, "fps", path, float),
             status=data.get("status"), residual=data.get("residual"), reference=data.get("reference"),
             reference_names=tuple(data["reference_names"].tolist()) if "reference_names" in data else (),
-            text=str(data.get("text", "")), _path=str(path),
+            text=str(data.get("text", "")), q_planned=data.get("q_planned"), _path=str(path),
         )
