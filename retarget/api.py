@@ -261,12 +261,14 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         from retarget.window import solve_windows
 
         res = solve_windows(rob, tg, fps_, res, keep_going=keep_going)
+        res.pop("q_planned", None)      # the windows re-solve q as a plan: no feed-forward is left in it
         mode = "balance+smooth" if balance else "smooth"
     t_done = time.perf_counter()
     traj = JointTrajectory(robot=rob.name, model_hash=rob.model_hash, joint_names=rob.joint_names, q=res["q"],
                            base_pos=res["base_pos"], base_quat=res["base_quat"], fps=fps_, status=res["status"],
                            residual=np.nan_to_num(res["residual"], nan=-1.0), reference=tg.pos,
-                           reference_names=tg.names, text=text)
+                           reference_names=tg.names, text=text,
+                           q_planned=res.get("q_planned"))     # set where the servo feed-forward was added
     summary: dict[str, Any] = {
         "robot": rob.name, "frames": int(len(joints)), "fps": fps_, "mode": mode,
         "retime_factor": round(float(factor), 3), "flight_frames_grounded": int(ground.sum()),

@@ -119,3 +119,19 @@ def test_very_short_motions(frames):
 def test_degenerate_skeleton_is_an_input_error():
     with pytest.raises(MotionInputError, match="degenerate"):
         retarget_motion(np.zeros((5, 22, 3)))
+
+
+def test_balance_trajectory_stores_the_plan_beside_the_commanded_targets(tmp_path):
+    """The servo feed-forward goes into ``q`` (what is streamed); ``q_planned`` keeps the IK pose."""
+    clip = synthetic_clip("wave", 1.0)
+    plain, _ = retarget_motion(clip, quality=False)
+    assert plain.q_planned is None                       # per-frame IK: q is the plan
+    traj, s = retarget_motion(clip, balance=True, quality=False)
+    assert s["sag_compensation"] is not None             # the shipped robot compensates servo sag
+    assert traj.q_planned is not None and traj.q_planned.shape == traj.q.shape
+    ff = np.abs(traj.q - traj.q_planned).max()
+    assert 1e-3 < ff <= 0.2 + 1e-9                       # the sag offsets (clipped to 0.2 rad)
+    traj.save(tmp_path / "t.npz")
+    back = JointTrajectory.load(tmp_path / "t.npz")
+    np.testing.assert_array_equal(back.q_planned, traj.q_planned)
+    assert back.content_hash() == traj.content_hash()
