@@ -1,6 +1,8 @@
 """Stage API: ``check_trajectory(traj, robot) -> BalanceReport`` (kinematic + dynamic balance check).
 
 ``robot`` is anything with an ``.xml_path`` (``retarget.robots.RobotSpec``) or a path to an MJCF.
+The kinematic check judges the planned pose (``traj.q_planned`` when stored, else ``q``;
+``summary["kinematic_pose"]`` says which); the playback commands ``q``, the servo targets.
 The verdict passes only when no failure is found: the kinematic ZMP leaves the support
 polygon for longer than ``zmp_violation_max_s`` (when ``kinematic_fails``), the open-loop
 playback falls (tilt, COM height, non-foot contact), the contact CoP sits on the support
@@ -9,6 +11,7 @@ pass rate is below ``robustness_min_pass_rate``.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -18,6 +21,7 @@ import numpy as np
 
 from sim.balance import KinematicSeries, first_sustained, kinematic_series
 from sim.dynamics import Playback, ground_offset, robustness_runs, simulate
+from sim.errors import SimError
 from sim.model import Binding, bind_trajectory, load_robot, mujoco
 from sim.report import BalanceReport, Failure
 from sim.settings import CheckSettings
@@ -77,15 +81,32 @@ def _zmp_vs_cop(binding: Binding, pb: Playback, settings: CheckSettings, until_s
     return ks.zmp, float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan")
 
 
+def kinematic_binding(binding: Binding, traj) -> Binding:
+    """The pose the kinematic check judges: the plan (``traj.q_planned``) when the trajectory stores
+    one, else ``binding`` itself. ``q`` then holds the commanded servo targets (plan + the servo
+    feed-forward that the servos' lag and sag take back out), which the dynamic playback commands."""
+    q_planned = getattr(traj, "q_planned", None)
+    if q_planned is None:
+        return binding
+    q_planned = np.asarray(q_planned, float)
+    if q_planned.shape != (binding.qpos.shape[0], len(binding.joint_qposadr)) or not np.isfinite(q_planned).all():
+        raise SimError(f"trajectory q_planned has shape {q_planned.shape} or NaN/inf; expected finite "
+                       f"({binding.qpos.shape[0]}, {len(binding.joint_qposadr)}) like q")
+    qpos = binding.qpos.copy()
+    qpos[:, binding.joint_qposadr] = q_planned
+    return dataclasses.replace(binding, qpos=qpos)
+
+
 def run_check(traj, robot, *, settings: CheckSettings | None = None) -> CheckResult:
     """Kinematic check, dynamic playback (and robustness reruns); returns the report and the series."""
     settings = settings or CheckSettings()
     start = time.perf_counter()
     path = xml_path_of(robot)
     binding = bind_trajectory(traj, load_robot(path), check_hash=settings.check_model_hash)
+    planned = kinematic_binding(binding, traj)
     b = binding.robot.base_qposadr
-    shifted = binding.qpos.copy()
-    shifted[:, b + 2] += ground_offset(binding, settings.ground_clearance_m)
+    shifted = planned.qpos.copy()
+    shifted[:, b + 2] += ground_offset(planned, settings.ground_clearance_m)
     ks = kinematic_series(binding.robot, shifted, 1.0 / binding.fps, contact_tol_m=settings.contact_tol_m)
     kin_fail = kinematic_failure(ks, settings)
     pb = simulate(binding, settings, ks.com[:, 2])
@@ -118,6 +139,7 @@ def run_check(traj, robot, *, settings: CheckSettings | None = None) -> CheckRes
     speed = np.abs(np.gradient(binding.targets(), 1.0 / binding.fps, axis=0)) if traj.n_frames > 1 \
         else np.zeros((1, binding.robot.model.nu))                                          # (T, nu) rad/s
     summary = {
+        "kinematic_pose": "commanded" if planned is binding else "planned",   # pose of the COM/ZMP check
         "kin_min_zmp_margin_m": float(np.nanmin(ks.margin)) if np.isfinite(ks.margin).any() else None,
         "kin_min_zmp_cart_margin_m": float(np.nanmin(ks.margin_cart)) if np.isfinite(ks.margin_cart).any() else None,
         "kin_min_com_margin_m": float(np.nanmin(ks.com_margin)) if np.isfinite(ks.com_margin).any() else None,

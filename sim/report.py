@@ -4,7 +4,9 @@ JSON layout (``to_dict``): ``schema``, ``passed``, ``reason`` (one line; "ok" wh
 ``failure_kind`` / ``failure_time_s`` (first failure, null when passed), ``failures`` (every
 kind found: kind, time_s, message), ``robot``, ``model_hash``, ``trajectory_hash``
 (``JointTrajectory.content_hash()``, checked by the streamer), ``n_frames``, ``fps``,
-``duration_s``, ``settings`` (``CheckSettings`` used), ``summary`` (scalar metrics),
+``duration_s``, ``settings`` (``CheckSettings`` used), ``summary`` (scalar metrics;
+``kinematic_pose``: "planned" when the kinematic check judged ``JointTrajectory.q_planned``,
+"commanded" when it judged ``q``),
 ``kinematic`` and ``dynamic`` (time series as lists, null for undefined samples),
 ``tracking`` (per-joint RMS/max error [rad], base errors [m]), ``warnings`` (MuJoCo warning
 counts), ``robustness`` (null, or pass rate and one row per rerun), ``mujoco_version``.

@@ -188,3 +188,29 @@ def test_robustness_gate_fails_when_perturbed_reruns_fall(xml, lean):
     gate = next(f for f in report.failures if f.kind == "robustness")
     assert "0% of perturbed reruns pass" in gate.message
     assert gate.time_s == pytest.approx(min(r["failure_time_s"] for r in rob["runs"]))
+
+
+def test_kinematic_check_judges_the_planned_pose_and_the_playback_commands_q(xml):
+    """``q`` = plan + a servo feed-forward: here both ankles 0.3 rad toe-down, so the commanded
+    pose stands on the toe edges only (its ZMP is behind them); the plan stands on flat feet."""
+    plan = lean_trajectory(xml, np.zeros(60), 20.0)
+    ankles = [JOINTS.index("l_ankle"), JOINTS.index("r_ankle")]
+    q_cmd = plan.q.copy()
+    q_cmd[:, ankles] += 0.3
+    commanded = dataclasses.replace(plan, q=q_cmd)                       # a /1-style trajectory
+    both = dataclasses.replace(plan, q=q_cmd, q_planned=plan.q)
+    as_commanded, as_planned, plan_only = (run_check(t, xml) for t in (commanded, both, plan))
+    kin = next(f for f in as_commanded.report.failures if f.kind == "zmp_outside_support")
+    assert "outside the support polygon" in kin.message
+    assert as_commanded.report.summary["kinematic_pose"] == "commanded"
+    assert as_commanded.report.summary["kin_min_zmp_margin_m"] < -0.02
+    s = as_planned.report.summary
+    assert s["kinematic_pose"] == "planned" and s["kin_zmp_violation"] is None
+    assert "zmp_outside_support" not in {f.kind for f in as_planned.report.failures}
+    assert s["kin_min_zmp_margin_m"] == plan_only.report.summary["kin_min_zmp_margin_m"] > 0.04
+    np.testing.assert_array_equal(as_planned.kinematic.zmp, plan_only.kinematic.zmp)
+    # the playback still commands q (the same targets and simulation as without a plan)
+    np.testing.assert_array_equal(as_planned.binding.targets(), as_commanded.binding.targets())
+    assert as_planned.binding.targets()[:, [as_planned.binding.robot.actuator_joints.index(j)
+                                            for j in ("l_ankle", "r_ankle")]].min() == pytest.approx(0.3)
+    assert as_planned.report.trajectory_hash == both.content_hash() != commanded.content_hash()
