@@ -31,6 +31,8 @@ def test_parco_run_cli_writes_every_contract(tmp_path):
     assert report["schema"] == "BalanceReport/1" and report["passed"] is True
     assert report["trajectory_hash"] == traj.content_hash()
     assert traj.n_frames == motion.n_frames
+    # balance mode: a JointTrajectory/2 with the plan; the streamer took it, the check judged the plan
+    assert traj.q_planned is not None and report["summary"]["kinematic_pose"] == "planned"
     lines = (out / "stream_log.jsonl").read_text().splitlines()
     assert json.loads(lines[0])["schema"] == "StreamLog/1" and len(lines) > 10
     html = (out / "report.html").read_text()
