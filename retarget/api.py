@@ -258,10 +258,15 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         res = balance_pass(rob, tg, fps_, res, keep_going=keep_going, skip=bad, gait_plan=gait)
         mode = "balance"
     if smooth:
-        from retarget.window import solve_windows
+        from retarget.window import commanded_targets, solve_windows
 
+        ff = res.pop("feed_forward", None)
+        if "q_planned" in res:          # the windows smooth the plan, then the feed-forward goes back on
+            res = dict(res, q=res.pop("q_planned"))
         res = solve_windows(rob, tg, fps_, res, keep_going=keep_going)
-        res.pop("q_planned", None)      # the windows re-solve q as a plan: no feed-forward is left in it
+        if ff is not None:
+            res["q_planned"] = res["q"].copy()
+            res["q"] = commanded_targets(rob, res["q_planned"], ff, fps_)
         mode = "balance+smooth" if balance else "smooth"
     t_done = time.perf_counter()
     traj = JointTrajectory(robot=rob.name, model_hash=rob.model_hash, joint_names=rob.joint_names, q=res["q"],

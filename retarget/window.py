@@ -163,6 +163,16 @@ def support_centre_path(centre: np.ndarray, single: np.ndarray) -> np.ndarray:
     return out
 
 
+def commanded_targets(rob: LoadedRobot, q_plan: np.ndarray, offsets: np.ndarray, fps: float) -> np.ndarray:
+    """The streamed targets of a plan: ``q_plan + offsets`` (the servo feed-forward) inside the joint
+    limits and, frame to frame, within the servo speed bound."""
+    q_cmd = np.clip(q_plan + offsets, rob.lower, rob.upper)
+    step = rob.cfg.max_speed_rad_s / fps
+    for t in range(1, len(q_cmd)):
+        q_cmd[t] = np.clip(q_cmd[t], q_cmd[t - 1] - step, q_cmd[t - 1] + step)
+    return q_cmd
+
+
 def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any], *, keep_going: bool,
                  skip: np.ndarray | None = None, gait_plan: str = "dynamic") -> dict[str, Any]:
     """Balance-aware re-solve of a per-frame result (see the module docstring).  ``gait_plan``
@@ -253,11 +263,8 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
         off = sag_offsets(rob, out["q"], out["base_pos"], out["base_quat"], plan, load_point=load,
                           fps=fps if dynamic else None)
         out["q_planned"] = out["q"].copy()
-        q_cmd = np.clip(out["q"] + off, rob.lower, rob.upper)
-        step = cfg.max_speed_rad_s / fps            # the streamed targets keep the servo speed bound
-        for t in range(1, T):
-            q_cmd[t] = np.clip(q_cmd[t], q_cmd[t - 1] - step, q_cmd[t - 1] + step)
-        out["q"] = q_cmd
+        out["feed_forward"] = off
+        out["q"] = commanded_targets(rob, out["q_planned"], off, fps)
         sag = offset_summary(off, rob.joint_names, out["q"], fps)
     com_m0, zmp_m0 = support_margins(rob, feet0, soles0, com0, tg.contact, fps)
     com_m1, zmp_m1 = support_margins(rob, feet1, soles1, com1, tg.contact, fps)

@@ -135,3 +135,18 @@ def test_balance_trajectory_stores_the_plan_beside_the_commanded_targets(tmp_pat
     back = JointTrajectory.load(tmp_path / "t.npz")
     np.testing.assert_array_equal(back.q_planned, traj.q_planned)
     assert back.content_hash() == traj.content_hash()
+
+
+def test_smoothing_a_balance_plan_keeps_the_servo_feed_forward():
+    """``--balance --smooth`` smooths the plan and puts the feed-forward back on the streamed targets."""
+    from retarget.robot_model import load_robot
+
+    clip = synthetic_clip("wave", 1.0)
+    bal, _ = retarget_motion(clip, balance=True, quality=False)
+    traj, s = retarget_motion(clip, balance=True, smooth=True, quality=False)
+    assert s["mode"] == "balance+smooth" and traj.q_planned is not None
+    rob = load_robot(default_robot())
+    ff_before, ff_after = bal.q - bal.q_planned, traj.q - traj.q_planned
+    assert np.abs(ff_after).max() > 1e-3                      # the offsets survive the smoothing
+    np.testing.assert_allclose(ff_after, ff_before, atol=0.02)  # the same feed-forward (the plans differ a little)
+    assert (traj.q >= rob.lower - 1e-9).all() and (traj.q <= rob.upper + 1e-9).all()
