@@ -19,12 +19,15 @@ def cell(m: dict | None) -> str:
     return "-" if not m else f"{m['mean']:.3f} ± {m['conf95']:.3f}"
 
 
+OFFICIAL_SAMPLING = {"greedy": False, "top_k": None, "temperature": 1.0, "stop": "any"}   # the paper protocol's
+
+
 def metric_table(results: list[dict]) -> str:
     lines = ["| Method | " + " | ".join(c for _, c in COLS) + " | reps |", "|---" * (len(COLS) + 2) + "|"]
     gt_done = False
     for res in results:
         smp = res.get("sampling") or {}
-        note = "" if not smp or smp == {"greedy": False, "top_k": None, "temperature": 1.0, "stop": "any"} else \
+        note = "" if not smp or smp == OFFICIAL_SAMPLING else \
             " (sampling: " + ", ".join(f"{k} {v}" for k, v in smp.items()) + ")"
         for name, row in res.get("rows", {}).items():
             if not gt_done:
@@ -45,7 +48,7 @@ def part_tables(results: list[dict]) -> str:
         if pc and pc.get("rerank", 1) > 1:
             out.append(f"Product pipeline ({pc['rerank']} candidates reranked by the corpus evaluator), "
                        "not the model's own numbers:")
-        if pc and (pc.get("greedy") or pc.get("top_k") or pc.get("temperature") != 1.0 or pc.get("stop") != "any"):
+        if pc and {k: v for k, v in pc.items() if k != "rerank"} != OFFICIAL_SAMPLING:
             out.append("Sampling: " + ", ".join(f"{k} {v}" for k, v in pc.items() if k != "rerank")
                        + " (the official protocol: categorical, temperature 1, any-part End)")
         pa = res.get("part_accuracy")

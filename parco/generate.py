@@ -80,7 +80,7 @@ def _best_candidate(model, text: str, args):
     """``args.candidates`` samples in one batch; the best text match of the shipped corpus evaluator wins,
     clips shorter than ``parco.pipeline.MIN_CANDIDATE_S`` last.  A ``Generation`` with ``candidate``/``match``."""
     from parco.model_zoo import Generation
-    from parco.pipeline import MIN_CANDIDATE_S, candidate_match
+    from parco.pipeline import MIN_CANDIDATE_S, candidate_match, pick_candidate
 
     t0 = time.perf_counter()
     seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little") % (2 ** 31)
@@ -89,9 +89,9 @@ def _best_candidate(model, text: str, args):
     t1 = time.perf_counter()
     match = candidate_match(text, pool, args.checkpoint)
     if match is None:
-        raise ParcoError(f"--candidates ranks with the corpus evaluator, which knows only the embedded model's corpus; "
-                         f"--checkpoint {args.checkpoint} is another model (use --candidates 1)")
-    i = max(range(len(pool)), key=lambda k: (pool[k].duration_s >= MIN_CANDIDATE_S, match[k]))
+        raise ParcoError("--candidates: the corpus evaluator cannot rank these samples (their features do not fit it; "
+                         "use --candidates 1)")
+    i = pick_candidate([float(m.duration_s < MIN_CANDIDATE_S) for m in pool], match)
     timings = {"sample_decode_s": t1 - t0, "rank_s": time.perf_counter() - t1}
     return Generation(pool[i], {}, seed, timings, candidate=i, match=match)
 
@@ -116,6 +116,9 @@ def main(args: argparse.Namespace) -> int:
     if args.candidates > 1 and (args.greedy or args.text_feature or args.save_tokens):
         raise ParcoError("--candidates N > 1 ranks categorical samples of a text; it cannot be combined with "
                          "--greedy, --text-feature or --save-tokens (use --candidates 1)")
+    if args.candidates > 1 and args.checkpoint:
+        raise ParcoError(f"--candidates ranks with the corpus evaluator, which knows only the embedded model's corpus; "
+                         f"--checkpoint {args.checkpoint} is another model (use --candidates 1)")
 
     import torch
 

@@ -107,7 +107,7 @@ def generate(text: str, *, seed: int | None = None, length_s: float | None = Non
 MIN_CANDIDATE_S = 1.0       # a candidate shorter than this (the CLI's shortest --length) is ranked last
 # ``run``'s sample count with the foot cleanup on: one batch of 4 costs ~40 ms more than one sample
 # and raised the seeds 0-9 pass rate of four prompt/length settings from 29/40 to 35/40 (docs/results.md);
-# ranked by text match behind the balance gate (``select_candidate(text=)``): held-out part accuracy 0.616 vs
+# ranked by text match behind the balance gate (``select_candidate(match=)``): held-out part accuracy 0.616 vs
 # 0.596 for the balance-only pick, left-right 0.38 vs 0.31, the same balance-check passes (docs/results.md, session 3)
 RUN_CANDIDATES = 4
 
@@ -145,21 +145,18 @@ def candidate_match(text: str, motions: list, checkpoint: str | Path | None = No
     return [round(float(x), 4) for x in ev.text_match(text, feats)]
 
 
-def select_candidate(motions: list, robot="default", *, text: str | None = None,
+def select_candidate(motions: list, robot="default", *,
                      match: list[float] | None = None) -> tuple[int, object, object, list[float]]:
     """Clean every candidate and pick one.  Balance score: ``CleanupReport.support_distance_m`` (mean
     pelvis distance from the planted feet: the static-balance measure a quasi-static robot gait needs),
-    +1 for candidates shorter than ``MIN_CANDIDATE_S``.  Without ``text``/``match``: the lowest balance
-    score.  With them (``match`` = ``candidate_match(text, motions)``, computed from ``text`` if not
-    given): among the balanced candidates (score within ``BALANCE_SLACK_M`` of the best, so a short or
+    +1 for candidates shorter than ``MIN_CANDIDATE_S``.  Without ``match``: the lowest balance
+    score.  With ``match`` (``candidate_match(text, motions, checkpoint)``): among the balanced candidates (score within ``BALANCE_SLACK_M`` of the best, so a short or
     clearly unbalanced candidate still loses) the best text match, ties to the lower balance score.
     Returns (index, cleaned motion, its report, every balance score)."""
     cfg = cleanup_config(robot)
     cleaned = [cleanup(m, robot, cfg=cfg) for m in motions]
     scores = [rep.support_distance_m + (1.0 if m.duration_s < MIN_CANDIDATE_S else 0.0)
               for m, (_, rep) in zip(motions, cleaned)]
-    if match is None and text is not None:
-        match = candidate_match(text, motions)
     i = pick_candidate(scores, match)
     return i, cleaned[i][0], cleaned[i][1], scores
 

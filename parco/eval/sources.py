@@ -122,12 +122,12 @@ class RerankedGenerator:
     def generate(self, texts: Sequence[str], rng: np.random.Generator) -> list[np.ndarray]:
         from parco.features import decode
         from parco.motion import HumanMotion
-        from parco.pipeline import select_candidate
+        from parco.pipeline import candidate_match, select_candidate
         from parco.sampling import sample
+        from parco.skeleton import skeleton_for
 
-        b, fps = self.base, (20.0 if self.base.dataset == "humanml3d" else 12.5)
-        skeleton = "smpl22" if b.dataset == "humanml3d" else "mmm21"
-        per = max(1, b.batch // self.n) if self.n <= b.batch else 1
+        b, sk = self.base, skeleton_for(self.base.dataset)
+        per = max(1, b.batch // self.n)
         out: list[np.ndarray] = []
         for s in range(0, len(texts), per):
             chunk = list(texts[s:s + per])
@@ -137,9 +137,9 @@ class RerankedGenerator:
                          stop=b.stop)
             for t, text in enumerate(chunk):
                 feats = [b._decode(res.decode_ids(t * self.n + k)) for k in range(self.n)]
-                motions = [HumanMotion(joints=decode(f, b.dataset), fps=fps, skeleton=skeleton, text=text, features=f)
-                           for f in feats]
-                i = select_candidate(motions, self.robot, text=text)[0]
+                motions = [HumanMotion(joints=decode(f, b.dataset), fps=sk.fps, skeleton=sk.name, text=text,
+                                       features=f) for f in feats]
+                i = select_candidate(motions, self.robot, match=candidate_match(text, motions))[0]
                 self.picks.append(i)
                 out.append(feats[i])
         return out

@@ -142,7 +142,7 @@ def test_reranked_generator_keeps_the_pick_of_select_candidate(world):
     from parco.eval.sources import CheckpointGenerator, RerankedGenerator, load_bundle
     from parco.features import decode
     from parco.motion import HumanMotion
-    from parco.pipeline import select_candidate
+    from parco.pipeline import candidate_match, select_candidate
     from parco.sampling import sample
 
     _, root, ckpt = world
@@ -157,7 +157,7 @@ def test_reranked_generator_keeps_the_pick_of_select_candidate(world):
     for t, text in enumerate(texts):
         feats = [base._decode(res.decode_ids(3 * t + k)) for k in range(3)]
         motions = [HumanMotion(joints=decode(f, "humanml3d"), fps=20.0, skeleton="smpl22", features=f) for f in feats]
-        i = select_candidate(motions, text=text)[0]
+        i = select_candidate(motions, match=candidate_match(text, motions))[0]
         assert i == rr.picks[t] and np.array_equal(out[t], feats[i])
     with pytest.raises(Exception, match="candidates"):
         RerankedGenerator(base, 0)
