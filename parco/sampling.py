@@ -281,7 +281,7 @@ class DecodePlan:
         if not self._per_part_built:           # before any part thread reads them
             with torch.no_grad():
                 self._build_per_part()
-        src = self._coord_inputs(xs, 1)
+        src: list = [None] * P   # layer 0 has no coordination step; each layer hands the next its input
         logits: list[torch.Tensor | None] = [None] * P
         # int8 matmuls on few rows are cheap enough that the threads' hand-offs cost more than
         # they gain (measured: B = 1 int8 39 ms/step on one thread, 55 ms split over two)
@@ -343,14 +343,13 @@ class DecodePlan:
                 if i == last:
                     return self._head_native(y, sl), None
                 return y, nxt if nxt is not None else self._src_native(y, i + 1, sl)
-            src = self._src_native(x, 1, slice(0, P))
         else:
             def run_layer(i, sl, x, src):
                 y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
                 if i == last:
                     return self._head_stacked(y, sl), None
                 return y, self._src_stacked(y, i + 1, sl)
-            src = self._src_stacked(x, 1, slice(0, P))
+        src = None      # layer 0 has no coordination step; each layer returns the next one's input
         for i in range(cfg.n_layers):
             outs: list = [None] * workers
 
@@ -359,10 +358,7 @@ class DecodePlan:
                 outs[g] = run_layer(i, sl, x[sl] if workers > 1 else x, src)
 
             if workers > 1:
-                futures = [_POOL.submit(run, g) for g in range(1, workers)]
-                run(0)
-                for f in futures:
-                    f.result()
+                _run_groups(lambda gs: [run(g) for g in gs], workers)   # one slice per worker
                 x = torch.cat([o[0] for o in outs])
                 src = None if outs[0][1] is None else torch.cat([o[1] for o in outs])
             else:
@@ -435,9 +431,6 @@ class DecodePlan:
         if self.cfg.fuse_variant == "paper":
             return x
         return F.layer_norm(x, (self.cfg.d_model,), *self.coord[layer][p][0])
-
-    def _coord_inputs(self, xs: list[torch.Tensor], layer: int) -> list[torch.Tensor | None]:
-        return [self._coord_input(x, layer, p) for p, x in enumerate(xs)]
 
     def _part_layer(self, i: int, p: int, x: torch.Tensor, src: list, B: int, n: int, pos: int,
                     mask: torch.Tensor | None, dropout: float, cache) -> torch.Tensor:
