@@ -659,6 +659,9 @@ def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: floa
     def sel(t):
         return min(max(t, 0), T - 1)
 
+    def zmp_taps(t):                          # cart-table ZMP of frame t: c_t - zc/g * (second difference)
+        return ((t - 1, -k), (t, 1 + 2 * k), (t + 1, -k))
+
     A_com = A if A_com is None else A_com
     b_com = b if b_com is None else b_com
     ri, ci, vi, rhs = [], [], [], []          # constraint triplets (sparse: a few entries per row)
@@ -669,7 +672,7 @@ def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: floa
             m = len(At)
             if m == 0:
                 continue
-            taps = ((t, 1.0),) if kind == 0 else ((t - 1, -k), (t, 1 + 2 * k), (t + 1, -k))
+            taps = ((t, 1.0),) if kind == 0 else zmp_taps(t)
             for tt, w in taps:
                 for a in range(2):
                     ri += list(range(r0, r0 + m))
@@ -704,7 +707,7 @@ def com_qp(c_ref: np.ndarray, A: list[np.ndarray], b: list[np.ndarray], zc: floa
         mr, mc, mv = [], [], []                  # M: c (2T) -> cart-table ZMP (2T), rest at both ends
         for t in range(T):
             for a in range(2):
-                for tt, w in ((t - 1, -k), (t, 1 + 2 * k), (t + 1, -k)):
+                for tt, w in zmp_taps(t):
                     mr.append(2 * t + a)
                     mc.append(2 * sel(tt) + a)
                     mv.append(w)

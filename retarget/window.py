@@ -70,15 +70,20 @@ def _eval(rob: LoadedRobot, x: np.ndarray, quats: np.ndarray):
     return np.array(kp), np.array(feet), np.array(soles), np.array(com)
 
 
+def cart_table_zmp(xy: np.ndarray, zc: float, fps: float) -> np.ndarray:
+    """(T, 2) cart-table ZMP ``c - zc / g * c''`` of a (T, 2) COM path [m] at height ``zc``
+    (central differences; the end frames count as unaccelerated)."""
+    acc = np.zeros_like(xy)
+    if len(xy) >= 3:
+        acc[1:-1] = (xy[2:] - 2 * xy[1:-1] + xy[:-2]) * fps ** 2
+    return xy - zc / G * acc
+
+
 def support_margins(rob: LoadedRobot, feet: np.ndarray, soles: np.ndarray, com: np.ndarray,
                     contact: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
     """(T,) COM and cart-table ZMP margins [m] inside the support polygon (NaN in flight)."""
     T = len(com)
-    acc = np.zeros_like(com)
-    if T >= 3:
-        acc[1:-1] = (com[2:] - 2 * com[1:-1] + com[:-2]) * fps ** 2
-    zc = float(np.mean(com[:, 2]))
-    zmp = com[:, :2] - zc / G * acc[:, :2]
+    zmp = cart_table_zmp(com[:, :2], float(np.mean(com[:, 2])), fps)
     hl, hw = rob.foot_half
 
     def margin(p, t):
@@ -206,22 +211,22 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
     foothold_moves = []
     for it in range(FOOTHOLD_ITERATIONS if gait.FOOTSTEPS and stepping else 1):
         A, b = support_halfplanes(rob, feet_p, soles_p, plan, cfg.balance.margin_m)
-        Ac2, bc2 = support_halfplanes(rob, feet_p, soles_p, plan, SINGLE_MARGIN_M)
-        Ac = [Ac2[t] if single[t] else A[t] for t in range(T)]
-        bc = [bc2[t] if single[t] else b[t] for t in range(T)]
-        centre = np.full((T, 2), np.nan)     # single support (planned): the COM settles over the foot centre
-        for t in np.flatnonzero(single):
-            centre[t] = soles_p[t, 0 if plan[t, 0] else 1, :2]
-        w_centre = CENTRE_WEIGHT
-        if gait.FOOTSTEPS and stepping:
-            centre, w_centre = support_centre_path(centre, single), STEP_CENTRE_WEIGHT
         if dynamic:     # ZMP preview over the footholds; the COM itself may leave the polygon
             zref = gait.zmp_reference(feet_p, soles_p, plan, fps)
             none = [np.zeros((0, 2))] * T
             c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=DYN_ACC_WEIGHT, A_com=none,
                                    b_com=[np.zeros(0)] * T, zmp_target=zref, zmp_weight=DYN_ZMP_WEIGHT,
                                    ref_weight=DYN_REF_WEIGHT)
-        else:
+        else:           # static: the COM itself inside the single-support polygon, settling over the foot centre
+            Ac2, bc2 = support_halfplanes(rob, feet_p, soles_p, plan, SINGLE_MARGIN_M)
+            Ac = [Ac2[t] if single[t] else A[t] for t in range(T)]
+            bc = [bc2[t] if single[t] else b[t] for t in range(T)]
+            centre = np.full((T, 2), np.nan)
+            for t in np.flatnonzero(single):
+                centre[t] = soles_p[t, 0 if plan[t, 0] else 1, :2]
+            w_centre = CENTRE_WEIGHT
+            if gait.FOOTSTEPS and stepping:
+                centre, w_centre = support_centre_path(centre, single), STEP_CENTRE_WEIGHT
             c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
                                    c_target=centre, target_weight=w_centre)
         if it == 0 and np.abs(c_star - c_ref).max() < 1e-3 and not stepping:
@@ -257,9 +262,7 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
         # the robot rolls 2 deg onto the new foot's edge)
         load = None
         if dynamic:      # in double support the load follows the planned ZMP, not the COM
-            acc = np.zeros_like(c_star)
-            acc[1:-1] = (c_star[2:] - 2 * c_star[1:-1] + c_star[:-2]) * fps ** 2
-            load = c_star - zc / G * acc
+            load = cart_table_zmp(c_star, zc, fps)
         off = sag_offsets(rob, out["q"], out["base_pos"], out["base_quat"], plan, load_point=load,
                           fps=fps if dynamic else None)
         out["q_planned"] = out["q"].copy()
