@@ -45,8 +45,9 @@ def save_npz(path: str | os.PathLike, schema: str, arrays: Mapping[str, Any]) ->
     atomic_write_bytes(path, lambda f: np.savez(f, **payload))
 
 
-def load_npz(path: str | os.PathLike, schema: str) -> dict[str, np.ndarray]:
-    """Load a contract file, checking that it exists, is an npz and has the given schema."""
+def load_npz(path: str | os.PathLike, schema: str, older: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Load a contract file, checking that it exists, is an npz and has the given schema (or one of
+    the ``older`` schemas its reader still accepts)."""
     path = Path(path)
     if not path.is_file():
         raise ContractError(path, f"no such file; expected a {schema} .npz")
@@ -59,8 +60,9 @@ def load_npz(path: str | os.PathLike, schema: str) -> dict[str, np.ndarray]:
     except (OSError, EOFError) as exc:
         raise ContractError(path, f"cannot read as .npz ({exc}); expected a {schema} file") from None
     got = str(data.pop("schema", "none"))
-    if got != schema:
-        raise ContractError(path, f"schema is {got!r}, expected {schema!r}")
+    if got != schema and got not in older:
+        also = f" (or the older {', '.join(map(repr, older))})" if older else ""
+        raise ContractError(path, f"schema is {got!r}, expected {schema!r}{also}")
     return data
 
 

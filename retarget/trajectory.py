@@ -160,14 +160,7 @@ class JointTrajectory:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "JointTrajectory":
-        try:
-            data = load_npz(path, SCHEMA)
-        except ContractError as exc:
-            try:
-                data = load_npz(path, SCHEMA_V1)
-            except ContractError:
-                raise ContractError(path, f"{str(exc)[len(exc.path) + 2:]} (or the older {SCHEMA_V1!r})") from None
-            data.pop("q_planned", None)     # not part of /1
+        data = load_npz(path, SCHEMA, older=(SCHEMA_V1,))   # a /1 file is a /2 without q_planned
         for key in ("q", "base_pos", "base_quat", "joint_names"):
             if key not in data:
                 raise ContractError(path, f"missing field {key!r}")
