@@ -220,10 +220,12 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         from parco.cleanup import foot_measures
         from retarget.retime import low_foot_support
 
-        low = low_foot_support(tg.contact | ground[:, None], foot_measures(joints, fps_)[0],
-                               rob.cfg.foot.contact_height_m, fps_)
-    if ground.any() or low.any():
-        tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low)
+        low = low_foot_support(tg.contact, foot_measures(joints, fps_)[0], rob.cfg.foot.contact_height_m, fps_)
+
+    def supported(tg):      # the grounded flights on both feet, the long low-foot flights on that foot
+        return dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low) if ground.any() or low.any() else tg
+
+    tg = supported(tg)
     if retime is None:
         times = (time_warp(tg.contact, fps_, dynamic=gait == "dynamic") if balance
                  else np.arange(len(joints), dtype=float))
@@ -238,11 +240,9 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     if slowed:
         joints = resample(joints, times)
         bad = resample(bad.astype(float), times) > 0
-        tg = scale_motion(joints, fps_, rob.cfg, rob.rest)
         ground = resample(ground.astype(float), times) > 0
         low = resample(low.astype(float), times) > 0
-        if ground.any() or low.any():
-            tg = dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low)
+        tg = supported(scale_motion(joints, fps_, rob.cfg, rob.rest))
     if not (slowed and balance):
         res = solve_frames(rob, tg, fps_, keep_going=keep_going, skip=bad)
     t_ik = time.perf_counter()
