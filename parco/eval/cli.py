@@ -26,9 +26,7 @@ import numpy as np
 
 from parco.errors import ParcoError
 
-ASSETS = Path(__file__).resolve().parent / "assets"
-DEFAULT_EVALUATOR = ASSETS / "corpus_evaluator.safetensors"
-DEFAULT_CLASSIFIER = ASSETS / "part_classifier.safetensors"
+from parco.eval.assets import DEFAULT_CLASSIFIER
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -77,8 +75,8 @@ def _log(args):
 def load_evaluator(spec: str, args):
     kind, _, arg = spec.partition(":")
     if kind == "corpus":
-        from parco.eval.corpus_evaluator import CorpusEvaluator
-        return CorpusEvaluator.load(arg or DEFAULT_EVALUATOR)
+        from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
+        return CorpusEvaluator.load(arg) if arg else shipped_evaluator()
     if kind == "t2m":
         from parco.eval.t2m_evaluator import T2MEvaluator
         if not args.glove:

@@ -143,7 +143,7 @@ _SHIPPED: list = []
 def shipped_evaluator() -> CorpusEvaluator:
     """The corpus evaluator shipped in ``parco/eval/assets`` (loaded once per process)."""
     if not _SHIPPED:
-        from parco.eval.cli import DEFAULT_EVALUATOR
+        from parco.eval.assets import DEFAULT_EVALUATOR
 
         _SHIPPED.append(CorpusEvaluator.load(DEFAULT_EVALUATOR))
     return _SHIPPED[0]
