@@ -76,6 +76,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--text-cache", default=None, help="caption-condition cache file (default OUT/text_features.pt)")
     t2m.add_argument("--clip-dir", default=None, help="local HF CLIP ViT-B/32 directory (for --text-encoder clip)")
     t2m.add_argument("--no-fuse", dest="fuse", action="store_false", help="coordination off (ablation)")
+    t2m.add_argument("--init", default=None, help="start from this checkpoint's transformer weights "
+                                                  "(fine-tuning: same model config, fresh optimiser)")
+    t2m.add_argument("--cond-drop", type=float, default=0.0,
+                     help="probability of training a sample on the null (all-zero) condition, for "
+                          "classifier-free guidance at sampling time (official: 0)")
     t2m.add_argument("--batch", type=int, default=128)
     t2m.add_argument("--lr", type=float, default=1e-4)
     t2m.add_argument("--iters", type=int, default=300_000)
@@ -100,6 +105,8 @@ def main(args: argparse.Namespace) -> int:
     for name in ("batch", "iters"):
         if getattr(args, name, 1) < 1:
             raise ParcoError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if not 0.0 <= getattr(args, "cond_drop", 0.0) < 1.0:
+        raise ParcoError(f"--cond-drop must be in [0, 1), got {args.cond_drop}; 0.1 is usual for guidance")
     if args.stage == "vq":
         from parco.train.vq import VQTrainConfig, train_vq
 

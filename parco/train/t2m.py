@@ -47,6 +47,8 @@ class T2MTrainConfig:
     text_cache: str | None = None  # per-caption condition cache (default OUT/text_features.pt)
     clip_dir: str | None = None
     fuse: bool = True              # coordination on/off (ablation)
+    init: str | None = None        # start from this checkpoint's transformer weights (fine-tuning; fresh optimiser)
+    cond_drop: float = 0.0         # classifier-free guidance training: P(condition -> null condition) per sample
     batch: int = 128
     lr: float = 1e-4
     iters: int = 300_000
@@ -167,6 +169,18 @@ def validate(model, items: Items, feats: torch.Tensor, vocab: Vocab, cfg: T2MTra
     return out
 
 
+def init_transformer(path: str, model) -> None:
+    """Copy the transformer weights of checkpoint ``path`` into ``model`` (same config, strict)."""
+    from parco.errors import ContractError
+
+    source = load_bundle(path, need_transformer=True).transformer
+    if source.cfg != model.cfg:
+        diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.cfg, k, None) != v)
+        raise ContractError(path, f"--init checkpoint's transformer config differs in {', '.join(diff)}; "
+                                  "pass the same --preset/--set values it was trained with")
+    model.load_state_dict(source.state_dict())
+
+
 def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     from parco.config import TransformerConfig
     from parco.text import build_text_encoder
@@ -192,9 +206,12 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     state = loop.RunState()
     if resume and run.has_state():
         state = run.resume(model, opt)
+    elif cfg.init:
+        init_transformer(cfg.init, model)
     net = dist.wrap(model)
     meta = {"dataset": bundle.dataset, "vq_checkpoint": str(cfg.vq), "fps": dataset_fps(bundle.dataset),
-            "train_items": len(train.codes), "val_items": len(val.codes), "captions": len(captions)}
+            "train_items": len(train.codes), "val_items": len(val.codes), "captions": len(captions),
+            "cond_drop": cfg.cond_drop}
 
     def evaluate_and_save() -> None:
         if dist.is_main:
@@ -220,10 +237,13 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
         cap = [train.captions[i][int(rng.integers(0, len(train.captions[i])))] for i in pick]
         inp, tgt = make_batch([train.codes[i] for i in pick], rng, vocab, block_size=t_cfg.block_size,
                               drop_p=cfg.drop_p, pkeep=cfg.pkeep, trim=True)
+        cond = feats[cap]
+        if cfg.cond_drop > 0:  # drawn after the batch, so a run without it keeps its batches
+            cond = cond.masked_fill(torch.from_numpy(rng.random(cfg.batch) < cfg.cond_drop)[:, None], 0.0)
         lr = loop.lr_at(step, cfg.lr, milestones=cfg.milestones, gamma=cfg.gamma)
         loop.set_lr(opt, lr)
         with loop.autocast(dist.device, cfg.amp):
-            logits = net(inp.to(dist.device), feats[cap].to(dist.device))
+            logits = net(inp.to(dist.device), cond.to(dist.device))
         loss, per_part = t2m_loss(logits, tgt.to(dist.device), vocab.pad)
         opt.zero_grad(set_to_none=True)
         loss.backward()
