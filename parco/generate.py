@@ -5,6 +5,7 @@ Options: ``--seed N`` (categorical sampling is reproducible per seed), ``--lengt
 ``--checkpoint DIR`` (default: the embedded model), ``--text-feature FEAT.npy`` (a
 precomputed condition vector used instead of the text encoder), ``--greedy``, ``--top-k K``,
 ``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``),
+``--guidance S`` (classifier-free guidance scale; default the checkpoint's recommended one, 1 = off),
 ``--candidates N`` (N samples in one batch, the best text match of the shipped corpus evaluator
 is kept; clips under 1 s last), ``--save-tokens TOKENS.npz`` (the sampled ids per part, official
 part order, schema ``ParcoSampleTokens/1``: one (L,) int64 array per part name, ``parts``, ``length``).
@@ -85,7 +86,7 @@ def _best_candidate(model, text: str, args):
     t0 = time.perf_counter()
     seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little") % (2 ** 31)
     pool = model.generate_batch(text, args.candidates, seed=seed, length_s=args.length, top_k=args.top_k,
-                                temperature=args.temperature, stop=args.stop)
+                                temperature=args.temperature, stop=args.stop, guidance=args.guidance)
     t1 = time.perf_counter()
     match = candidate_match(text, pool, args.checkpoint)
     if match is None:
@@ -135,7 +136,8 @@ def main(args: argparse.Namespace) -> int:
         gen = _best_candidate(model, text, args)
     else:
         gen = model.generate_full(text, seed=args.seed, length_s=args.length, greedy=args.greedy, cond=cond,
-                                  top_k=args.top_k, temperature=args.temperature, stop=args.stop)
+                                  top_k=args.top_k, temperature=args.temperature, stop=args.stop,
+                                  guidance=args.guidance)
     gen.motion.save(args.out)
     if args.save_tokens:
         import numpy as np

@@ -84,7 +84,7 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
     return int(min(max(round(length_s * fps / rate), 1), max_tokens))
 
 
-def add_sampling_arguments(parser, stop: str = "any") -> None:
+def add_sampling_arguments(parser, stop: str = "any", guidance: str = "the checkpoint's") -> None:
     """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group)."""
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
     parser.add_argument("--top-k", type=int, default=None, help="categorical sampling from the k best ids only")
@@ -93,6 +93,9 @@ def add_sampling_arguments(parser, stop: str = "any") -> None:
                         help="stop rule: any (official: a sample ends when any part draws End) or mean (one End "
                              f"draw per step from the part-averaged End probability; parco.sampling.sample). "
                              f"Default {stop}")
+    parser.add_argument("--guidance", type=float, default=None, metavar="S",
+                        help="classifier-free guidance scale (1 = off, the official sampler; needs a model trained "
+                             f"with --cond-drop). Default: {guidance}")
 
 
 def check_sampling_arguments(args) -> None:
@@ -101,6 +104,21 @@ def check_sampling_arguments(args) -> None:
         raise PromptError(f"--top-k must be >= 1, got {args.top_k}")
     if not args.temperature > 0:
         raise PromptError(f"--temperature must be > 0, got {args.temperature}")
+    g = getattr(args, "guidance", None)
+    if g is not None and not (np.isfinite(g) and g >= 0):
+        raise PromptError(f"--guidance must be a finite scale >= 0 (1 = off), got {g}")
+
+
+def guidance_scale(extra: dict, guidance: float | None, name: str) -> float:
+    """The guidance scale to sample with: ``guidance``, or the checkpoint's recommended one (``extra["guidance"]``,
+    set when a model trained with null conditions is shipped; 1 = off). ``PromptError`` when a scale other than 1
+    is asked of a checkpoint trained without null conditions (``extra["cond_drop"]`` absent or 0)."""
+    if guidance is None:
+        return float(extra.get("guidance", 1.0))
+    if guidance != 1.0 and not float(extra.get("cond_drop", 0.0)) > 0:
+        raise PromptError(f"guidance {guidance:g} needs a model trained with null conditions (parco train t2m "
+                          f"--cond-drop); {name or 'this checkpoint'} was not (use --guidance 1)")
+    return float(guidance)
 
 
 @dataclass
@@ -146,13 +164,18 @@ class TextToMotion:
             raise ParcoError(f"text encoder gives {cond.shape[1]} values, the transformer expects {self.cond_dim}")
         return cond
 
+    def guidance(self, guidance: float | None = None) -> float:
+        """The guidance scale a call with ``guidance`` samples with (None: the checkpoint's recommended one)."""
+        return guidance_scale(self.ckpt.extra or {}, guidance, self.name)
+
     def generate(self, text: str, *, seed: int | None = None, length_s: float | None = None,
                  stop: str = PRODUCT_STOP) -> object:
         """Prompt -> ``HumanMotion`` (categorical sampling, reproducible for a given seed)."""
         return self.generate_full(text, seed=seed, length_s=length_s, stop=stop).motion
 
     def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, greedy: bool = False,
-                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP) -> Generation:
+                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP,
+                      guidance: float | None = None) -> Generation:
         import torch
 
         from parco.sampling import sample
@@ -161,6 +184,7 @@ class TextToMotion:
         if warning:
             warnings.warn(warning, stacklevel=2)
         n_tok = length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens)
+        scale = self.guidance(guidance)
         timings = {}
         t0 = time.perf_counter()
         if cond is None:
@@ -178,7 +202,8 @@ class TextToMotion:
         max_tok = n_tok if n_tok is not None else self.transformer.cfg.max_tokens
         with torch.no_grad():
             res = sample(self.transformer, cond, greedy=greedy, generator=gen, top_k=top_k,
-                         temperature=temperature, max_tokens=max_tok, min_tokens=n_tok or 0, stop=stop)
+                         temperature=temperature, max_tokens=max_tok, min_tokens=n_tok or 0, stop=stop,
+                         guidance=scale)
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
@@ -188,10 +213,11 @@ class TextToMotion:
         return Generation(motion, tokens, seed if not greedy else None, timings)
 
     def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
-                       top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP) -> list:
+                       top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP,
+                       guidance: float | None = None) -> list:
         """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
         reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream).
-        ``top_k``, ``temperature``, ``stop``: as for ``parco.sampling.sample``."""
+        ``top_k``, ``temperature``, ``stop``, ``guidance``: as for ``generate_full``."""
         import torch
 
         from parco.sampling import sample
@@ -202,12 +228,13 @@ class TextToMotion:
         if warning:
             warnings.warn(warning, stacklevel=2)
         n_tok = length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens)
+        scale = self.guidance(guidance)
         seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
         cond = self.condition(text).repeat(n, 1)
         with torch.no_grad():
             res = sample(self.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
                          max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
-                         min_tokens=n_tok or 0, top_k=top_k, temperature=temperature, stop=stop)
+                         min_tokens=n_tok or 0, top_k=top_k, temperature=temperature, stop=stop, guidance=scale)
         out = []
         for b in range(n):
             m = self._decode(res.decode_ids(b), text, seed)

@@ -82,6 +82,8 @@ int8 steps of fewer than 8 rows (one thread is faster there).
 """
 from __future__ import annotations
 
+import math
+
 import os
 import threading
 import warnings
@@ -648,7 +650,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
            draft: str | None = None, draft_tokens: int = 8, stop: str = "any",
-           backend: str | None = None) -> SampleResult:
+           backend: str | None = None, guidance: float = 1.0) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -662,8 +664,14 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     part-averaged End probability; see :func:`_choose_mean_stop`; not with ``draft``). Before ``min_tokens``
     both rules draw the same numbers, so a fixed length (``min_tokens == max_tokens``) gives the same tokens.
     ``backend``: ``"native"`` (default where the kernels build) or ``"torch"`` (see ``resolve_backend``).
+    ``guidance``: classifier-free guidance scale ``s`` (1 = off, the official sampler). Every sample also runs
+    on the null condition (all zeros) and decides from ``u + s * (c - u)`` (``c``, ``u``: its conditioned and
+    null logits; returned logits are these). Only meaningful for a model trained with null conditions
+    (``parco train t2m --cond-drop``); costs twice the rows. Not with ``draft``.
     """
     cfg = model.cfg
+    if not (math.isfinite(guidance) and guidance >= 0) or (guidance != 1.0 and draft is not None):
+        raise ValueError(f"guidance must be a finite scale >= 0 (1 = off; not with draft), got {guidance!r}")
     if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
         raise ValueError(f"stop must be 'any' or 'mean' (and 'any' with draft), got {stop!r}")
     if cond.ndim != 2 or cond.shape[1] != cfg.cond_dim:
@@ -680,17 +688,29 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
                                       return_logits, greedy, backend)
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision, stop, backend)
+                       return_logits, precision, stop, backend, guidance)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None):
+            stop="any", backend=None, guidance=1.0):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
-    cache = plan.new_cache(B)
-    logits = plan.step(None, cond, cache, 0, drop)[:, :, 0]                # (B_active, P, K+1)
+    guided = guidance != 1.0
+    if guided:  # rows [cond; null]: the null half follows the tokens of its sample
+        cond = torch.cat([cond, torch.zeros_like(cond)])
+
+    def step(tok, pos):
+        z = plan.step(tok if tok is None or not guided else torch.cat([tok, tok]), cond if tok is None else None,
+                      cache, pos, drop)[:, :, 0]
+        if not guided:
+            return z
+        c, u = z.chunk(2)
+        return u + guidance * (c - u)
+
+    cache = plan.new_cache(cond.shape[0])
+    logits = step(None, 0)                                                # (B_active, P, K+1)
     lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
     out = torch.full((B, P, max_tokens), cfg.pad_id, dtype=torch.long, device=dev)
     kept = torch.zeros(B, P, max_tokens, cfg.n_outputs, device=dev) if return_logits else None
@@ -712,8 +732,8 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             break
         if bool(ended.any()):  # drop finished samples from the batch and the cache
             active, tok = active[live], tok[live]
-            plan.keep(cache, live)
-        logits = plan.step(tok[:, :, None], None, cache, k + 1, drop)[:, :, 0]
+            plan.keep(cache, torch.cat([live, live]) if guided else live)
+        logits = step(tok[:, :, None], k + 1)
     l_max = int(lengths.max()) if B else 0
     out = out[:, :, :l_max]
     all_logits = kept[:, :, :steps] if kept is not None else None

@@ -53,7 +53,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER), help="part classifier (.safetensors)")
     g = p.add_argument_group("sampling of the generated motions (default: the official protocol, categorical, "
                              "temperature 1, no top-k, a sample stops when any part draws End)")
-    add_sampling_arguments(g)
+    add_sampling_arguments(g, guidance="1 (official)")
     g.add_argument("--rerank", type=int, default=1, metavar="N",
                    help="part control only: N candidates per prompt, the one the product pipeline keeps "
                         "(parco.pipeline.select_candidate with the corpus evaluator's text match)")
@@ -151,7 +151,7 @@ def sampling_options(args) -> dict:
     if args.rerank < 1:
         raise ParcoError(f"--rerank must be >= 1 (1 = no reranking), got {args.rerank}")
     return {"greedy": bool(args.greedy), "top_k": args.top_k, "temperature": float(args.temperature),
-            "stop": args.stop}
+            "stop": args.stop, "guidance": 1.0 if args.guidance is None else float(args.guidance)}
 
 
 def main(args) -> int:

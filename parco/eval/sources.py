@@ -76,7 +76,7 @@ class CheckpointGenerator(_BundleMixin):
     """Text → raw features with a checkpoint's text encoder, transformer and VQ decoder."""
 
     def __init__(self, bundle, *, greedy: bool = False, top_k: int | None = None, temperature: float = 1.0,
-                 batch: int = 32, encoder=None, stop: str = "any"):
+                 batch: int = 32, encoder=None, stop: str = "any", guidance: float = 1.0):
         super().__init__(bundle)
         if bundle.transformer is None:
             raise ParcoError("checkpoint has no transformer; it can only be evaluated as VQ reconstructions "
@@ -88,6 +88,10 @@ class CheckpointGenerator(_BundleMixin):
         self.encoder = encoder or build_text_encoder(bundle.text_encoder or {"kind": "minilm"})
         self.greedy, self.top_k, self.temperature, self.batch = greedy, top_k, temperature, batch
         self.stop = stop  # sampler stop rule: "any" (official) or "mean" (opt-in, parco.sampling.sample)
+        from parco.model_zoo import guidance_scale
+
+        # classifier-free guidance scale (1 = off, official); refused for a model trained without null conditions
+        self.guidance = guidance_scale(bundle.extra or {}, guidance, "the evaluated checkpoint")
 
     @torch.no_grad()
     def generate(self, texts: Sequence[str], rng: np.random.Generator) -> list[np.ndarray]:
@@ -99,7 +103,7 @@ class CheckpointGenerator(_BundleMixin):
             cond = torch.as_tensor(self.encoder.encode(chunk), dtype=torch.float32)
             gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
             res = sample(self.trans, cond, greedy=self.greedy, top_k=self.top_k, temperature=self.temperature,
-                         generator=gen, stop=self.stop)
+                         generator=gen, stop=self.stop, guidance=self.guidance)
             out += [self._decode(res.decode_ids(b)) for b in range(len(chunk))]
         return out
 
@@ -134,7 +138,7 @@ class RerankedGenerator:
             cond = torch.as_tensor(b.encoder.encode(chunk), dtype=torch.float32).repeat_interleave(self.n, 0)
             gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
             res = sample(b.trans, cond, greedy=b.greedy, top_k=b.top_k, temperature=b.temperature, generator=gen,
-                         stop=b.stop)
+                         stop=b.stop, guidance=b.guidance)
             for t, text in enumerate(chunk):
                 feats = [b._decode(res.decode_ids(t * self.n + k)) for k in range(self.n)]
                 motions = [HumanMotion(joints=decode(f, b.dataset), fps=sk.fps, skeleton=sk.name, text=text,

@@ -89,6 +89,7 @@ def test_text_feature_replaces_encoder(ckpt_dir, tmp_path, capsys):
     ("", [], "empty"), ("   \t ", [], "empty"), ("walk \udcff\udcfe", [], "UTF-8"),
     (PROMPT, ["--length", "0.5"], "outside 1-10 s"), (PROMPT, ["--length", "11"], "outside 1-10 s"),
     (PROMPT, ["--length", "nan"], "outside 1-10 s"),
+    (PROMPT, ["--guidance", "2"], "--cond-drop"), (PROMPT, ["--guidance", "-1"], "--guidance"),
 ])
 def test_bad_input_is_one_line_error(ckpt_dir, tmp_path, capsys, text, extra, needle):
     out = tmp_path / "bad.npz"

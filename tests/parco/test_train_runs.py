@@ -83,6 +83,23 @@ def test_t2m_resume_repeats_uninterrupted_run(trained):
     assert [r["step"] for r in _rows(resumed / "train.csv")] == [r["step"] for r in _rows(straight / "train.csv")]
 
 
+def test_t2m_fine_tune_from_a_checkpoint_with_null_conditions(trained):
+    """--init starts from the checkpoint's weights (its step-0 validation is the source's last one); the run
+    records its --cond-drop so that guidance can be allowed; another model config is refused."""
+    from parco.errors import ContractError
+
+    root, data, _ = trained
+    source = train_t2m(_t2m_cfg(root, data, "ft_source", 20))
+    cfg = _t2m_cfg(root, data, "ft", 10)
+    tuned = train_t2m(T2MTrainConfig(**{**cfg.__dict__, "init": str(source / "last"), "cond_drop": 0.5}))
+    assert _rows(tuned / "val.csv")[0]["val_loss"] == _rows(source / "val.csv")[-1]["val_loss"]
+    assert load_bundle(tuned / "last").extra["cond_drop"] == 0.5
+    assert load_bundle(source / "last").extra["cond_drop"] == 0.0
+    other = _t2m_cfg(root, data, "ft_other", 10)
+    with pytest.raises(ContractError, match="n_layers"):
+        train_t2m(T2MTrainConfig(**{**other.__dict__, "init": str(source / "last"), "overrides": ("n_layers=1",)}))
+
+
 def test_resume_drops_log_rows_written_after_the_saved_state(trained):
     """A run stopped between two saves has logged steps that the resumed run does again."""
     root, data, _ = trained
@@ -113,6 +130,14 @@ def test_cli_missing_dataset_is_one_line_error(tmp_path, capsys):
     rc = cli(["train", "vq", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--preset", "tiny"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "train.txt" in err and "parco corpus build" in err
+
+
+@pytest.mark.parametrize("value", ["1.0", "-0.1"])
+def test_cli_cond_drop_out_of_range_is_one_line_error(tmp_path, capsys, value):
+    rc = cli(["train", "t2m", "--data", str(tmp_path), "--vq", str(tmp_path), "--tokens", str(tmp_path),
+              "--out", str(tmp_path / "run"), "--cond-drop", value])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--cond-drop" in err and not (tmp_path / "run").exists()
 
 
 def _torchrun_two_cpu(train_args: list[str]) -> None:
