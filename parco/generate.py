@@ -148,7 +148,8 @@ def main(args: argparse.Namespace) -> int:
         save_npz(args.save_tokens, TOKENS_SCHEMA, arrays | {"parts": np.array(list(gen.tokens)),
                                                            "length": len(next(iter(gen.tokens.values())))})
     m = gen.motion
-    seed = "greedy" if gen.seed is None else f"seed {gen.seed}"
+    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (
+        f", guidance {model.guidance(args.guidance):g}" if model.guidance(args.guidance) != 1.0 else "")
     pick = (f", candidate {gen.candidate} of {args.candidates}, text match "
             + " / ".join(f"{x:.3f}" for x in gen.match)) if gen.candidate is not None else ""
     print(f"wrote {args.out}: {m.n_frames} frames, {m.duration_s:.1f} s at {m.fps:g} fps ({seed}{pick})")

@@ -104,9 +104,13 @@ def check_sampling_arguments(args) -> None:
         raise PromptError(f"--top-k must be >= 1, got {args.top_k}")
     if not args.temperature > 0:
         raise PromptError(f"--temperature must be > 0, got {args.temperature}")
-    g = getattr(args, "guidance", None)
-    if g is not None and not (np.isfinite(g) and g >= 0):
-        raise PromptError(f"--guidance must be a finite scale >= 0 (1 = off), got {g}")
+    check_guidance(getattr(args, "guidance", None))
+
+
+def check_guidance(guidance: float | None) -> None:
+    """One-line ``PromptError`` unless ``guidance`` is None or a finite scale >= 0."""
+    if guidance is not None and not (np.isfinite(guidance) and guidance >= 0):
+        raise PromptError(f"--guidance must be a finite scale >= 0 (1 = off), got {guidance}")
 
 
 def guidance_scale(extra: dict, guidance: float | None, name: str) -> float:
@@ -115,6 +119,7 @@ def guidance_scale(extra: dict, guidance: float | None, name: str) -> float:
     is asked of a checkpoint trained without null conditions (``extra["cond_drop"]`` absent or 0)."""
     if guidance is None:
         return float(extra.get("guidance", 1.0))
+    check_guidance(guidance)
     if guidance != 1.0 and not float(extra.get("cond_drop", 0.0)) > 0:
         raise PromptError(f"guidance {guidance:g} needs a model trained with null conditions (parco train t2m "
                           f"--cond-drop); {name or 'this checkpoint'} was not (use --guidance 1)")

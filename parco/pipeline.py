@@ -91,16 +91,18 @@ def load_model(checkpoint: str | Path | None = None):
 
 def generate(text: str, *, seed: int | None = None, length_s: float | None = None,
              checkpoint: str | Path | None = None, clean_feet: bool = True, robot="default",
-             candidates: int = 1):
+             candidates: int = 1, guidance: float | None = None):
     """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
     (``cleanup``) unless ``clean_feet=False``.  ``candidates > 1`` samples that many in one batch
-    and returns the one ``select_candidate`` ranks first with ``candidate_match`` (cleaned; needs ``clean_feet``)."""
+    and returns the one ``select_candidate`` ranks first with ``candidate_match`` (cleaned; needs ``clean_feet``).
+    ``guidance``: classifier-free guidance scale (None: the checkpoint's recommended one; ``TextToMotion.guidance``)."""
     if candidates > 1:
         if not clean_feet:
             raise BridgeError("candidates > 1 ranks cleaned motions; it needs clean_feet=True")
-        pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint)
+        pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint,
+                                   guidance=guidance)
         return select_candidate(pool, robot, match=candidate_match(text, pool, checkpoint))[1]
-    motion = load_model(checkpoint).generate(text, seed=seed, length_s=length_s)
+    motion = load_model(checkpoint).generate_full(text, seed=seed, length_s=length_s, guidance=guidance).motion
     return cleanup(motion, robot)[0] if clean_feet else motion
 
 
@@ -113,14 +115,14 @@ RUN_CANDIDATES = 4
 
 
 def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: float | None = None,
-                        checkpoint: str | Path | None = None) -> list:
+                        checkpoint: str | Path | None = None, guidance: float | None = None) -> list:
     """``n`` raw ``HumanMotion`` samples of one prompt from one batched sampling call (seeded;
     candidate 0 is not the single-sample result of the same seed: the batch draws its own stream)."""
     from parco.model_zoo import PromptError
 
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise PromptError(f"candidates must be >= 1, got {n}")
-    return load_model(checkpoint).generate_batch(text, n, seed=seed, length_s=length_s)
+    return load_model(checkpoint).generate_batch(text, n, seed=seed, length_s=length_s, guidance=guidance)
 
 
 # A candidate whose support distance exceeds the pool's best by more than this is "unbalanced" and ranked
@@ -237,20 +239,24 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         baud: int = 2_000_000, seed: int | None = 0, length_s: float | None = None, balance: bool = True,
         render: bool = False, checkpoint: str | Path | None = None, force: bool = False,
         realtime: bool = True, clean_feet: bool = True, candidates: int | None = None,
-        echo: Callable[[str], None] | None = print) -> RunResult:
+        guidance: float | None = None, echo: Callable[[str], None] | None = print) -> RunResult:
     """Run every stage, writing all contracts into ``out_dir``; raise ``StageFailed`` at the first failure.
 
     ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
     feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``.
     ``candidates > 1``: the generate stage samples that many in one batch and the cleanup stage
     keeps the one ``select_candidate`` ranks first with the text match (its raw form is
-    ``motion_raw.npz``); default ``RUN_CANDIDATES`` with the cleanup, 1 without."""
+    ``motion_raw.npz``); default ``RUN_CANDIDATES`` with the cleanup, 1 without.  ``guidance``: as for
+    ``generate``."""
     if candidates is None:
         candidates = RUN_CANDIDATES if clean_feet else 1
     if not (isinstance(candidates, int) and candidates >= 1):
         raise BridgeError(f"--candidates is {candidates!r}; expected a whole number >= 1 (1 = a single sample)")
     if candidates > 1 and not clean_feet:
         raise BridgeError("--candidates ranks cleaned motions; drop --no-foot-cleanup or use --candidates 1")
+    from parco.model_zoo import check_guidance
+
+    check_guidance(guidance)
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
     out.mkdir(parents=True, exist_ok=True)
     result = RunResult(out_dir=out)
@@ -275,10 +281,12 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
 
     def do_generate():
         if candidates > 1:
-            pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint)
+            pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint,
+                                       guidance=guidance)
             frames = "/".join(str(m.n_frames) for m in pool)
             return pool, f"{candidates} candidates in one batch, {frames} frames", True
-        motion = generate(text, seed=seed, length_s=length_s, checkpoint=checkpoint, clean_feet=False)
+        motion = generate(text, seed=seed, length_s=length_s, checkpoint=checkpoint, clean_feet=False,
+                          guidance=guidance)
         path = out / ("motion_raw.npz" if clean_feet else "motion.npz")
         motion.save(path)
         result.files["motion_raw" if clean_feet else "motion"] = path
@@ -405,6 +413,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         f"among those whose pelvis stays within {BALANCE_SLACK_M * 100:.0f} cm of the most balanced "
                         f"one's distance from the planted feet (parco.pipeline.select_candidate). Default "
                         f"{RUN_CANDIDATES} (1 with --no-foot-cleanup)")
+    p.add_argument("--guidance", type=float, default=None, metavar="S",
+                   help="classifier-free guidance scale of the text model (1 = off; default: the checkpoint's "
+                        "recommended one)")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
     p.add_argument("--force", action="store_true", help="stream even if the balance check fails (dangerous on hardware)")
@@ -416,7 +427,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         run(args.text, out_dir=args.out, robot=args.robot, port=port, baud=args.baud, seed=args.seed,
             length_s=args.length, balance=not args.no_balance, render=args.render, checkpoint=args.checkpoint,
-            force=args.force, clean_feet=not args.no_foot_cleanup, candidates=args.candidates)
+            force=args.force, clean_feet=not args.no_foot_cleanup, candidates=args.candidates,
+            guidance=args.guidance)
     except StageFailed as exc:
         print(f"parco run: {exc}", file=sys.stderr)
         return exc.exit_code

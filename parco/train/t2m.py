@@ -211,7 +211,7 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     net = dist.wrap(model)
     meta = {"dataset": bundle.dataset, "vq_checkpoint": str(cfg.vq), "fps": dataset_fps(bundle.dataset),
             "train_items": len(train.codes), "val_items": len(val.codes), "captions": len(captions),
-            "cond_drop": cfg.cond_drop}
+            "cond_drop": cfg.cond_drop, "init": cfg.init}
 
     def evaluate_and_save() -> None:
         if dist.is_main:

@@ -106,7 +106,8 @@ def test_sampling_flags_are_recorded_and_checked(world, capsys):
                      "--source", "real", "--replications", "1", "--temperature", "0.7", "--top-k", "5",
                      "--stop", "mean", "--threads", "1", "-o", str(out), "-q"])
     assert rc == 0
-    assert json.loads(out.read_text())["sampling"] == {"greedy": False, "top_k": 5, "temperature": 0.7, "stop": "mean"}
+    assert json.loads(out.read_text())["sampling"] == {"greedy": False, "top_k": 5, "temperature": 0.7, "stop": "mean",
+                                                          "guidance": 1.0}
     capsys.readouterr()
     for flags, needle in ((["--top-k", "0"], "--top-k"), (["--temperature", "0"], "--temperature"),
                           (["--rerank", "0"], "--rerank")):
