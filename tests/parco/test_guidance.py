@@ -1,5 +1,5 @@
-"""Classifier-free guidance: the sampler against a full-recompute reference of ``u + s (c - u)``, the
-null-condition training switch, and who may use a scale other than 1."""
+"""Classifier-free guidance: the sampler against the full-recompute reference of ``u + s (c - u)``
+(``test_model_sampling.reference``), and who may use a scale other than 1."""
 from __future__ import annotations
 
 import argparse
@@ -9,30 +9,9 @@ import torch
 
 from parco.model_zoo import PromptError, check_sampling_arguments, guidance_scale
 from parco.sampling import sample
-from test_model_sampling import BACKENDS, COND, model, need  # noqa: F401  (the sharp-logit tiny model fixture)
+from test_model_sampling import BACKENDS, COND, model, need, reference  # noqa: F401  (model: the sharp-logit fixture)
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
-
-
-@torch.no_grad()
-def guided_reference(model, cond, scale, max_tokens=50):
-    """Whole prefix through the model every step, on the condition and on zeros, one sample at a time;
-    greedy on ``u + scale * (c - u)``, official stop rule. Per sample: tokens (P, L), logits (P, steps, K+1)."""
-    out, end = [], model.cfg.end_id
-    for b in range(cond.shape[0]):
-        seq = torch.zeros(1, model.cfg.n_parts, 0, dtype=torch.long)
-        steps = []
-        for _ in range(max_tokens):
-            c = model(seq, cond[b:b + 1])[0, :, -1]
-            u = model(seq, torch.zeros_like(cond[b:b + 1]))[0, :, -1]
-            logits = u + scale * (c - u)
-            steps.append(logits)
-            nxt = logits.argmax(-1)
-            if bool((nxt == end).any()):
-                break
-            seq = torch.cat([seq, nxt[None, :, None]], 2)
-        out.append((seq[0], torch.stack(steps, 1)))
-    return out
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -40,7 +19,7 @@ def test_guided_greedy_equals_the_two_pass_reference_per_sample(model, backend):
     need(backend, model)
     cond = torch.randn(4, COND, generator=torch.Generator().manual_seed(11))
     res = sample(model, cond, guidance=2.5, return_logits=True, backend=backend)
-    ref = guided_reference(model, cond, 2.5)
+    ref = reference(model, cond, guidance=2.5)
     assert len({int(n) for n in res.lengths}) > 1, "the case must retire rows at different steps"
     for b, (tokens, logits) in enumerate(ref):
         n = int(res.lengths[b])

@@ -36,8 +36,9 @@ def model():
 
 
 @torch.no_grad()
-def reference(model, cond, max_tokens=50, mask_end=False):
-    """Full prefix through the model at every step, one sample at a time, official stop rule.
+def reference(model, cond, max_tokens=50, mask_end=False, guidance=1.0):
+    """Full prefix through the model at every step, one sample at a time, official stop rule; with
+    ``guidance`` s != 1 a second pass on the null condition (zeros) and the logits ``u + s (c - u)``.
     Returns per-sample (tokens (P, L), per-step last-position logits (P, steps, K+1))."""
     out = []
     end = model.cfg.end_id
@@ -46,6 +47,9 @@ def reference(model, cond, max_tokens=50, mask_end=False):
         steps = []
         for _ in range(max_tokens):
             logits = model(seq, cond[b:b + 1])[0, :, -1]
+            if guidance != 1.0:
+                null = model(seq, torch.zeros_like(cond[b:b + 1]))[0, :, -1]
+                logits = null + guidance * (logits - null)
             steps.append(logits)
             if mask_end:
                 logits = logits.clone()
