@@ -20,7 +20,9 @@ Finished samples leave the batch (their rows are dropped from the KV cache), so 
 batch costs what its running samples need.
 
 Modes: greedy (argmax, lowest id wins ties) or categorical with ``temperature`` and
-optional ``top_k``; ``generator`` makes categorical draws reproducible. The sampler
+optional ``top_k``; ``generator`` makes categorical draws reproducible. ``guidance=s`` (not in
+the paper; 1 = off) adds classifier-free guidance: each sample also runs on the null condition
+(zeros) in the same batch and every mode decides from ``u + s (c - u)``. The sampler
 runs under ``no_grad`` and honours the model's train/eval state (the official demo
 samples in train() mode with dropout on; with a KV cache the dropout masks of cached
 positions are drawn once rather than once per pass).
@@ -83,7 +85,6 @@ int8 steps of fewer than 8 rows (one thread is faster there).
 from __future__ import annotations
 
 import math
-
 import os
 import threading
 import warnings
