@@ -211,21 +211,45 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
                                f"expected SMPL-22 joint positions in metres")
     rob = load_robot(spec)
     t_load = time.perf_counter()
-    tg = scale_motion(joints, fps_, rob.cfg, rob.rest)
     from retarget.retime import ground_flight, resample, time_warp
 
-    ground = ground_flight(tg.contact, fps_) if balance else np.zeros(len(joints), bool)
-    low = np.zeros((len(joints), 2), bool)
-    if balance:
-        from parco.cleanup import foot_measures
-        from retarget.retime import low_foot_support
+    def flight_support(joints):
+        """Targets and the frames stood on: grounded flights (both feet), long flights on a low foot,
+        hops and taps (one foot: ``hop_support``, ``tap_support``)."""
+        tg = scale_motion(joints, fps_, rob.cfg, rob.rest)
+        ground = ground_flight(tg.contact, fps_) if balance else np.zeros(len(joints), bool)
+        low = hop = np.zeros((len(joints), 2), bool)
+        if balance:
+            from parco.cleanup import foot_measures
+            from retarget.retime import hop_support, low_foot_support, tap_support
 
-        low = low_foot_support(tg.contact, foot_measures(joints, fps_)[0], rob.cfg.foot.contact_height_m, fps_)
+            height = foot_measures(joints, fps_)[0]
+            low = low_foot_support(tg.contact, height, rob.cfg.foot.contact_height_m, fps_)
+            hop = hop_support(tg.contact, height, fps_)
+            ankles = [tg.names.index(n) for n in ("L_ankle", "R_ankle")]
+            hop = hop | tap_support(tg.contact | ground[:, None] | low | hop, tg.pos[:, ankles, :2], fps_)
+        return tg, ground, low, hop
 
-    def supported(tg):      # the grounded flights on both feet, the long low-foot flights on that foot
-        return dataclasses.replace(tg, contact=tg.contact | ground[:, None] | low) if ground.any() or low.any() else tg
+    def supported(tg, regrounded=False):
+        """The grounded flights on both feet, the low-foot and hop flights on that foot; with
+        ``regrounded`` also the short flights the contact of a resampled clip has where one foot
+        lifts as the other lands (``ground_flight`` again)."""
+        extra = ground[:, None] | low | hop
+        if regrounded:
+            extra = extra | ground_flight(tg.contact | extra, fps_)[:, None]
+        return dataclasses.replace(tg, contact=tg.contact | extra) if extra.any() else tg
 
+    tg, ground, low, hop = flight_support(joints)
     tg = supported(tg)
+    settle = 0
+    if balance and gait == "dynamic":       # a clip cut mid-step: put the foot down and stand (gait.settle_end)
+        from retarget.gait import settle_end
+
+        joints, settle = settle_end(joints, tg.contact, fps_)
+        if settle:
+            bad = np.r_[bad, np.zeros(settle, bool)]
+            tg, ground, low, hop = flight_support(joints)
+            tg = supported(tg)
     if retime is None:
         times = (time_warp(tg.contact, fps_, dynamic=gait == "dynamic") if balance
                  else np.arange(len(joints), dtype=float))
@@ -242,7 +266,8 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         bad = resample(bad.astype(float), times) > 0
         ground = resample(ground.astype(float), times) > 0
         low = resample(low.astype(float), times) > 0
-        tg = supported(scale_motion(joints, fps_, rob.cfg, rob.rest))
+        hop = resample(hop.astype(float), times) > 0
+        tg = supported(scale_motion(joints, fps_, rob.cfg, rob.rest), regrounded=balance)
     if not (slowed and balance):
         res = solve_frames(rob, tg, fps_, keep_going=keep_going, skip=bad)
     t_ik = time.perf_counter()
@@ -277,7 +302,8 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     summary: dict[str, Any] = {
         "robot": rob.name, "frames": int(len(joints)), "fps": fps_, "mode": mode,
         "retime_factor": round(float(factor), 3), "flight_frames_grounded": int(ground.sum()),
-        "flight_frames_on_low_foot": int(low.any(axis=1).sum()),
+        "flight_frames_on_low_foot": int(low.any(axis=1).sum()), "frames_stood_hop_or_tap": int(hop.any(axis=1).sum()),
+        "settle_frames_added": settle,      # input frames appended by gait.settle_end (before the retime)
         "scale": round(tg.scale, 5), "human_height_m": round(tg.human_height_m, 3),
         "robot_height_m": round(rob.rest.height, 3),
         "seconds": {"load": round(t_load - t0, 4), "per_frame_ik": round(t_ik - t_load, 4),

@@ -431,3 +431,45 @@ def open_double_support(contact: np.ndarray, fps: float, ds_s: float | None = No
             out[e - k0:e, new] = True
             out[e:e + k1, old] = True
     return out
+
+
+SETTLE_LAND_S = 0.3     # a clip cut mid-step: the swing foot is put down over this long [s] ...
+SETTLE_HOLD_S = 0.5     # ... then both feet stand this long before the trajectory ends [s]
+SETTLE_KNEE_SHARE = 0.5  # ... the swing knee drops by this fraction of the foot's drop
+
+
+def settle_end(joints: np.ndarray, contact: np.ndarray, fps: float, land_s: float | None = None,
+               hold_s: float | None = None) -> tuple[np.ndarray, int]:
+    """Human joints (T, 22, 3), y up, of a clip that ends mid-step (``contact`` (T, 2): one foot on
+    the floor in the last frame, in a clip that steps) extended by a settle: the last pose is held
+    while the swing foot's ankle and toe come down (minimum jerk over ``land_s``, horizontal
+    position kept) to the stance foot's ankle and toe heights, then both feet stand ``hold_s``.
+    Returns (joints, frames added); a clip ending on both feet, in flight or without steps is
+    returned as it is (0 added).
+
+    A generated walk cut at its length stops on one foot with the other in the air; the plan
+    then ends in single support, the check holds that pose and the robot rolls off the stance
+    foot's edge (measured: seed 0 of the walk-and-wave prompt, ``cop_on_edge`` 0.3 s before the
+    end).  With the foot down the balance pass plans a last step onto it and the ZMP reference
+    ramps to the middle of the feet (``zmp_reference``: the last weight shift)."""
+    from parco.skeleton import SMPL22
+
+    c = np.asarray(contact, bool)
+    if len(joints) < 2 or c[-1].sum() != 1 or not (c.sum(axis=1) == 1).any():
+        return joints, 0
+    land = max(1, int(round((SETTLE_LAND_S if land_s is None else land_s) * fps)))
+    hold = max(1, int(round((SETTLE_HOLD_S if hold_s is None else hold_s) * fps)))
+    up = SMPL22.up_axis
+    stance = 0 if c[-1, 0] else 1
+    feet = (SMPL22.feet_left, SMPL22.feet_right)
+    swing_knee = SMPL22.index("L_knee" if stance == 1 else "R_knee")
+    last = joints[-1]
+    tail = np.repeat(last[None], land + hold, axis=0)
+    w = _min_jerk(np.r_[np.arange(1, land + 1) / land, np.ones(hold)])
+    drop = 0.0
+    for k_sw, k_st in zip(feet[1 - stance], feet[stance]):
+        d = last[k_st, up] - last[k_sw, up]        # <= 0: the swing joint comes down to the stance one
+        tail[:, k_sw, up] = last[k_sw, up] + w * d
+        drop = min(drop, d)
+    tail[:, swing_knee, up] = last[swing_knee, up] + SETTLE_KNEE_SHARE * w * drop
+    return np.concatenate([joints, tail], axis=0), land + hold

@@ -70,6 +70,58 @@ def low_foot_support(contact: np.ndarray, height: np.ndarray, height_m: float, f
     return out
 
 
+HOP_MAX_S = 0.4        # balance mode, stepping clips: a flight up to this long is stood on one foot (``hop_support``)
+
+
+def hop_support(contact: np.ndarray, height: np.ndarray, fps: float, min_s: float | None = None,
+                max_s: float | None = None) -> np.ndarray:
+    """(T, 2) bool mask of the frames to put one foot in contact on: in each flight (neither foot
+    in ``contact``) longer than ``min_s`` (shorter ones are ``ground_flight``'s) and at most
+    ``max_s`` long, the foot that is lower on average over the flight (``height`` (T, 2) toe
+    heights, human m).  Only for a clip that steps on each foot (a walk): a generated walk hops, both
+    toes 7-23 cm up for 0.2-0.4 s, where it stops or turns to do the next thing (measured on the
+    session-4 model); open-loop servos cannot fly, so the robot stands on that foot and the other
+    one swings on.  A clip without a step on each foot (a jump) keeps its flights."""
+    min_s = FLIGHT_GROUND_S if min_s is None else min_s
+    max_s = HOP_MAX_S if max_s is None else max_s
+    out = np.zeros(contact.shape, bool)
+    if not ((contact[:, 0] & ~contact[:, 1]).any() and (contact[:, 1] & ~contact[:, 0]).any()):
+        return out
+    flight = ~contact.any(axis=1)
+    for a, e, k in _runs(flight.astype(int)):
+        n = (e - a) / fps
+        if k == 1 and min_s + 1e-9 < n <= max_s + 1e-9:
+            out[a:e, int(np.argmin(height[a:e].mean(axis=0)))] = True
+    return out
+
+
+TAP_SWING_MAX_S = 0.25  # balance mode: a swing this short (human pace) [s] ...
+TAP_M = 0.03            # ... that lands this close to where it lifted off [m, robot scale] is a tap (``tap_support``)
+
+
+def tap_support(contact: np.ndarray, foot_xy: np.ndarray, fps: float, max_s: float | None = None,
+                dist_m: float | None = None) -> np.ndarray:
+    """(T, 2) bool mask of the swing frames to keep a foot down on: each swing of foot s (a gap
+    between two of its stance phases) of at most ``max_s`` after which the foot lands within
+    ``dist_m`` of where it lifted off (``foot_xy`` (T, 2, 2) the foot's position per frame, median
+    over each stance phase).  A generated walk shuffles where it stops: a foot lifts for 0.15-0.2 s
+    and comes down 1 cm away (measured on the session-4 model); the robot would shift its weight
+    twice in 0.4 s for nothing and roll onto the other foot's edge, so that foot stays down."""
+    from parco.cleanup import true_runs
+
+    max_s = TAP_SWING_MAX_S if max_s is None else max_s
+    dist_m = TAP_M if dist_m is None else dist_m
+    out = np.zeros(contact.shape, bool)
+    for s in range(2):
+        runs = true_runs(contact[:, s])
+        for (a0, e0), (a1, e1) in zip(runs[:-1], runs[1:]):
+            p0 = np.median(foot_xy[a0:e0, s], axis=0)
+            p1 = np.median(foot_xy[a1:e1, s], axis=0)
+            if (a1 - e0) / fps <= max_s + 1e-9 and np.linalg.norm(p1 - p0) <= dist_m:
+                out[e0:a1, s] = True
+    return out
+
+
 def _runs(n: np.ndarray) -> list[tuple[int, int, int]]:
     """Runs of an equal support code (left + 2 right): (start, end, code)."""
     runs, t = [], 0
