@@ -441,11 +441,11 @@ SETTLE_KNEE_SHARE = 0.5  # ... the swing knee drops by this fraction of the foot
 def settle_end(joints: np.ndarray, contact: np.ndarray, fps: float, land_s: float | None = None,
                hold_s: float | None = None) -> tuple[np.ndarray, int]:
     """Human joints (T, 22, 3), y up, of a clip that ends mid-step (``contact`` (T, 2): one foot on
-    the floor in the last frame, in a clip that steps) extended by a settle: the last pose is held
+    the floor in the last frame, in a clip that stands on each foot in turn) extended by a settle: the last pose is held
     while the swing foot's ankle and toe come down (minimum jerk over ``land_s``, horizontal
     position kept) to the stance foot's ankle and toe heights, then both feet stand ``hold_s``.
-    Returns (joints, frames added); a clip ending on both feet, in flight or without steps is
-    returned as it is (0 added).
+    Returns (joints, frames added); a clip ending on both feet or in flight, or one that never
+    stands on each foot (a one-leg stand) is returned as it is (0 added).
 
     A generated walk cut at its length stops on one foot with the other in the air; the plan
     then ends in single support, the check holds that pose and the robot rolls off the stance
@@ -455,7 +455,8 @@ def settle_end(joints: np.ndarray, contact: np.ndarray, fps: float, land_s: floa
     from parco.skeleton import SMPL22
 
     c = np.asarray(contact, bool)
-    if len(joints) < 2 or c[-1].sum() != 1 or not (c.sum(axis=1) == 1).any():
+    steps = (c[:, 0] & ~c[:, 1]).any() and (c[:, 1] & ~c[:, 0]).any()      # single support on each foot: a walk
+    if len(joints) < 2 or c[-1].sum() != 1 or not steps:
         return joints, 0
     land = max(1, int(round((SETTLE_LAND_S if land_s is None else land_s) * fps)))
     hold = max(1, int(round((SETTLE_HOLD_S if hold_s is None else hold_s) * fps)))

@@ -291,3 +291,84 @@ def test_unknown_gait_is_a_one_line_error():
 
     with pytest.raises(RetargetError, match="gait 'fast' is unknown; expected one of dynamic, static"):
         retarget_motion(synthetic_clip("walk", 1.0), balance=True, gait="fast")
+
+
+def test_settle_end_puts_the_swing_foot_down_and_holds_the_last_pose():
+    from parco.skeleton import SMPL22
+    from retarget.synthetic import synthetic_clip
+
+    j = synthetic_clip("walk", 2.0)
+    c = _contact("2" * 10 + "1" * 30)                  # ends on the left foot, the right one swinging
+    la, lt = SMPL22.feet_left
+    ra, rt = SMPL22.feet_right
+    j[-1, [ra, rt], 1] = j[-1, [la, lt], 1] + 0.08     # the right foot 8 cm up in the last frame
+    out, n = gait.settle_end(j, c, FPS)
+    assert n == round((gait.SETTLE_LAND_S + gait.SETTLE_HOLD_S) * FPS) and len(out) == len(j) + n
+    assert np.array_equal(out[:len(j)], j)
+    end = out[-1]
+    assert np.allclose(end[[ra, rt], 1], end[[la, lt], 1])              # both feet on the same level
+    assert np.allclose(end[[ra, rt]][:, [0, 2]], j[-1, [ra, rt]][:, [0, 2]])   # where it was, horizontally
+    others = [k for k in range(22) if k not in (ra, rt, SMPL22.index("R_knee"))]
+    assert np.allclose(out[len(j):, others], j[-1, others])           # the rest of the pose held
+    drop = np.diff(out[len(j) - 1:, rt, 1])
+    assert (drop <= 1e-12).all() and np.allclose(out[-round(gait.SETTLE_HOLD_S * FPS):, rt, 1], end[rt, 1])
+    for ends in ("3", "0"):                                          # both feet down / flight: unchanged
+        same, k = gait.settle_end(j, _contact("2" * 10 + "1" * 29 + ends), FPS)
+        assert k == 0 and same is j
+    assert gait.settle_end(j, _contact("3" * 10 + "1" * 30), FPS)[1] == 0   # no steps (a one-leg stand)
+
+
+def test_walk_cut_mid_step_ends_at_rest_on_both_feet(rob):
+    """A walk cut with one foot in the air: the dynamic plan puts it down and ends at rest, both
+    feet on the floor, COM still and the cart-table ZMP inside the support by the margin, and it
+    passes the MuJoCo check."""
+    from retarget.synthetic import synthetic_clip
+    from retarget.window import _eval, cart_table_zmp
+
+    clip = synthetic_clip("walk", 2.0, seed=3)
+    traj, s = retarget_motion(clip, default_robot(), balance=True, keep_going=True, fps=FPS, quality=False)
+    assert s["gait_plan"] == "dynamic" and s["settle_frames_added"] > 0
+    x = np.concatenate([traj.base_pos, np.zeros((traj.n_frames, 3)), traj.q_planned], axis=1)
+    _, feet, soles, com = _eval(rob, x, traj.base_quat)
+    k = round(gait.SETTLE_HOLD_S * FPS)                              # the final stand
+    assert (soles[-k:, :, 2] < 0.003).all()                          # both soles on the floor
+    speed = np.linalg.norm(np.diff(com[-k:, :2], axis=0), axis=1) * FPS
+    assert speed[-3:].max() < 0.005 and (np.diff(speed) <= 1e-4).all()   # the COM slows down to rest [m/s]
+    both = np.ones((len(com), 2), bool)
+    _, zmp_m = support_margins(rob, feet, soles, com, both, FPS)
+    assert zmp_m[-k:].min() >= MARGIN - 2e-3
+    centre = 0.5 * (soles[-1, 0, :2] + soles[-1, 1, :2])
+    assert np.linalg.norm(cart_table_zmp(com[:, :2], ZC, FPS)[-1] - centre) < 0.01   # over the middle of the feet
+    from sim.api import check_trajectory
+
+    rep = check_trajectory(traj, default_robot())       # without the settle: cop_on_edge 0.1 s before the end
+    assert rep.passed, rep.reason
+
+
+def test_hop_support_stands_a_walks_hop_on_the_lower_foot_but_not_a_jump():
+    from retarget.retime import hop_support
+
+    walk = _contact("3" * 4 + "1" * 8 + "2" * 8 + "0" * 6 + "3" * 6)   # a 0.3 s hop after two steps
+    h = np.full((len(walk), 2), 0.15)
+    h[20:26] = [0.09, 0.18]                    # both toes high; the left one lower
+    out = hop_support(walk, h, FPS)
+    assert out[20:26, 0].all() and out.sum() == 6
+    jump = _contact("3" * 10 + "0" * 6 + "3" * 10)                  # no steps: a jump keeps its flight
+    assert not hop_support(jump, h[:len(jump)], FPS).any()
+    long = _contact("3" * 4 + "1" * 8 + "2" * 8 + "0" * 10 + "3" * 6)   # 0.5 s: a real jump
+    assert not hop_support(long, np.zeros((len(long), 2)), FPS).any()
+    short = _contact("3" * 4 + "1" * 8 + "2" * 8 + "0" * 3 + "3" * 6)   # 0.15 s: ground_flight's
+    assert not hop_support(short, np.zeros((len(short), 2)), FPS).any()
+
+
+def test_tap_support_keeps_a_foot_down_that_lands_where_it_lifted():
+    from retarget.retime import tap_support
+
+    c = _contact("3" * 10 + "1" * 4 + "3" * 10 + "1" * 8 + "3" * 10)   # right foot: a 0.2 s tap, a 0.4 s swing
+    xy = np.zeros((len(c), 2, 2))
+    xy[:, 1] = [0.0, -0.05]
+    xy[24:, 1, 0] += 0.01                      # the tap lands 1 cm on
+    out = tap_support(c, xy, FPS)
+    assert out[10:14, 1].all() and out.sum() == 4                   # the 0.4 s swing is a step
+    xy[14:, 1, 0] += 0.05                      # the tap lands 6 cm on: a (short) step
+    assert not tap_support(c, xy, FPS).any()
