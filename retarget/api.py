@@ -226,8 +226,9 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
             height = foot_measures(joints, fps_)[0]
             low = low_foot_support(tg.contact, height, rob.cfg.foot.contact_height_m, fps_)
             hop = hop_support(tg.contact, height, fps_)
-            ankles = [tg.names.index(n) for n in ("L_ankle", "R_ankle")]
-            hop = hop | tap_support(tg.contact | ground[:, None] | low | hop, tg.pos[:, ankles, :2], fps_)
+            if {"L_ankle", "R_ankle"} <= set(tg.names):
+                ankles = [tg.names.index(n) for n in ("L_ankle", "R_ankle")]
+                hop = hop | tap_support(tg.contact | ground[:, None] | low | hop, tg.pos[:, ankles, :2], fps_)
         return tg, ground, low, hop
 
     def supported(tg, regrounded=False):

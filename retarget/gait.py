@@ -170,7 +170,8 @@ def limit_steps(steps: list[list[tuple]], T: int, fwd_max: float | None = None,
 
 
 STEP_FWD_MAX_M = 0.10   # balance mode: a foothold at most this far ahead of / behind the other foot [m] (0.07 and 0.12 pass the same corpus sample)
-STEP_LAT_MAX_M = 0.14   # ... and at most this far to its side (rest stance 0.105; leg reach ~0.1-0.15 m from a crouched hip)
+STEP_LAT_MAX_M = 0.12   # ... and at most this far to its side (rest stance 0.105; leg reach ~0.1-0.15 m from a crouched hip;
+                        # 0.14 until session 4: a generated walk that turns where it stops lands 14 cm wide and rolls off)
 
 
 def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarray, soles: np.ndarray,
