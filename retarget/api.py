@@ -261,7 +261,10 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
     factor = (len(times) - 1) / max(len(joints) - 1, 1)
     slowed = len(times) != len(joints)
     if slowed and balance:      # per-frame pass at human pace, resampled: the balance pass re-solves anyway
-        res = _resample_result(solve_frames(rob, tg, fps_, keep_going=keep_going, skip=bad), times)
+        # (every frame, with ``keep_going``: its failures raise there), so this warm start flags its
+        # failed or unreachable frames instead of stopping the run (a generated walk's frame 10.01 cm
+        # off at human pace was 5.8 cm off after the balance pass)
+        res = _resample_result(solve_frames(rob, tg, fps_, keep_going=True, skip=bad), times)
     if slowed:
         joints = resample(joints, times)
         bad = resample(bad.astype(float), times) > 0

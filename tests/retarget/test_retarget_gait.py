@@ -372,3 +372,32 @@ def test_tap_support_keeps_a_foot_down_that_lands_where_it_lifted():
     assert out[10:14, 1].all() and out.sum() == 4                   # the 0.4 s swing is a step
     xy[14:, 1, 0] += 0.05                      # the tap lands 6 cm on: a (short) step
     assert not tap_support(c, xy, FPS).any()
+
+
+def test_balance_warm_start_flags_frames_and_the_re_solve_still_raises(monkeypatch):
+    """The per-frame pass at human pace is only the balance pass's starting point: it flags an
+    unreachable frame (keep_going) instead of stopping the run; the balance re-solve of every frame
+    keeps the caller's ``keep_going`` (False: its failures raise)."""
+    import retarget.api as api
+    from retarget.solver import IKFailed
+    from retarget.synthetic import synthetic_clip
+
+    real = api.solve_frames
+    calls = []
+
+    def solve(*a, keep_going, **k):
+        calls.append(keep_going)
+        return real(*a, keep_going=keep_going, **k)
+
+    monkeypatch.setattr(api, "solve_frames", solve)
+    _, s = retarget_motion(synthetic_clip("walk", 2.0, seed=3), default_robot(), balance=True, quality=False)
+    assert s["retime_factor"] > 1.0 and calls[0] is True and set(calls[1:]) == {False}
+
+    def failing(*a, keep_going, **k):
+        if not keep_going:
+            raise IKFailed(3, "unreachable", {"residual_m": 0.2, "max_residual_m": 0.1})
+        return real(*a, keep_going=keep_going, **k)
+
+    monkeypatch.setattr(api, "solve_frames", failing)
+    with pytest.raises(IKFailed, match="unreachable"):
+        retarget_motion(synthetic_clip("walk", 2.0, seed=3), default_robot(), balance=True, quality=False)
