@@ -170,7 +170,8 @@ def limit_steps(steps: list[list[tuple]], T: int, fwd_max: float | None = None,
 
 
 STEP_FWD_MAX_M = 0.10   # balance mode: a foothold at most this far ahead of / behind the other foot [m] (0.07 and 0.12 pass the same corpus sample)
-STEP_LAT_MAX_M = 0.14   # ... and at most this far to its side (rest stance 0.105; leg reach ~0.1-0.15 m from a crouched hip)
+STEP_LAT_MAX_M = 0.12   # ... and at most this far to its side (rest stance 0.105; leg reach ~0.1-0.15 m from a crouched hip;
+                        # 0.14 until session 4: a generated walk that turns where it stops lands 14 cm wide and rolls off)
 
 
 def plan_footsteps(rob: LoadedRobot, tg: Targets, kp: np.ndarray, feet: np.ndarray, soles: np.ndarray,
@@ -431,3 +432,46 @@ def open_double_support(contact: np.ndarray, fps: float, ds_s: float | None = No
             out[e - k0:e, new] = True
             out[e:e + k1, old] = True
     return out
+
+
+SETTLE_LAND_S = 0.3     # a clip cut mid-step: the swing foot is put down over this long [s] ...
+SETTLE_HOLD_S = 0.5     # ... then both feet stand this long before the trajectory ends [s]
+SETTLE_KNEE_SHARE = 0.5  # ... the swing knee drops by this fraction of the foot's drop
+
+
+def settle_end(joints: np.ndarray, contact: np.ndarray, fps: float, land_s: float | None = None,
+               hold_s: float | None = None) -> tuple[np.ndarray, int]:
+    """Human joints (T, 22, 3), y up, of a clip that ends mid-step (``contact`` (T, 2): one foot on
+    the floor in the last frame, in a clip that stands on each foot in turn) extended by a settle: the last pose is held
+    while the swing foot's ankle and toe come down (minimum jerk over ``land_s``, horizontal
+    position kept) to the stance foot's ankle and toe heights, then both feet stand ``hold_s``.
+    Returns (joints, frames added); a clip ending on both feet or in flight, or one that never
+    stands on each foot (a one-leg stand) is returned as it is (0 added).
+
+    A generated walk cut at its length stops on one foot with the other in the air; the plan
+    then ends in single support, the check holds that pose and the robot rolls off the stance
+    foot's edge (measured: seed 0 of the walk-and-wave prompt, ``cop_on_edge`` 0.3 s before the
+    end).  With the foot down the balance pass plans a last step onto it and the ZMP reference
+    ramps to the middle of the feet (``zmp_reference``: the last weight shift)."""
+    from parco.skeleton import SMPL22
+
+    c = np.asarray(contact, bool)
+    steps = (c[:, 0] & ~c[:, 1]).any() and (c[:, 1] & ~c[:, 0]).any()      # single support on each foot: a walk
+    if len(joints) < 2 or c[-1].sum() != 1 or not steps:
+        return joints, 0
+    land = max(1, int(round((SETTLE_LAND_S if land_s is None else land_s) * fps)))
+    hold = max(1, int(round((SETTLE_HOLD_S if hold_s is None else hold_s) * fps)))
+    up = SMPL22.up_axis
+    stance = 0 if c[-1, 0] else 1
+    feet = (SMPL22.feet_left, SMPL22.feet_right)
+    swing_knee = SMPL22.index("L_knee" if stance == 1 else "R_knee")
+    last = joints[-1]
+    tail = np.repeat(last[None], land + hold, axis=0)
+    w = _min_jerk(np.r_[np.arange(1, land + 1) / land, np.ones(hold)])
+    drop = 0.0
+    for k_sw, k_st in zip(feet[1 - stance], feet[stance]):
+        d = last[k_st, up] - last[k_sw, up]        # <= 0: the swing joint comes down to the stance one
+        tail[:, k_sw, up] = last[k_sw, up] + w * d
+        drop = min(drop, d)
+    tail[:, swing_knee, up] = last[swing_knee, up] + SETTLE_KNEE_SHARE * w * drop
+    return np.concatenate([joints, tail], axis=0), land + hold
