@@ -20,9 +20,10 @@ as slow; ``--module-reference`` adds that row too, with its own speed-up column 
 
 Modes (``parco.sampling.sample``), each on every backend of ``--backends`` (``native``: the C
 kernels of ``parco.native``; ``torch``: torch ops): ``KV cache fp32|bf16|int8`` (weights in
-that precision; int8 is torch only) and ``KV fp32, X draft`` (greedy draft decoding: X
-proposes up to 8 tokens (``--draft-tokens``: other lengths, rows ``k=N``), one fp32 pass
-verifies them, so the tokens are the fp32 ones by construction). ``--per-part`` adds ``KV fp32|bf16 per-part plan``: the torch plan layout
+that precision) and ``KV fp32, X draft`` (greedy draft decoding: X proposes up to 8 tokens
+(``--draft-tokens``: other lengths, rows ``k=N``), one fp32 pass verifies them, so the tokens
+are the fp32 ones by construction; ``accepted/round`` is the mean number of draft tokens the
+fp32 pass accepted per round, ``parco.sampling.draft_stats``, with the rounds in brackets). ``--per-part`` adds ``KV fp32|bf16 per-part plan``: the torch plan layout
 before the stacked one (``per_part_layout``). The "backend" column is the one that ran.
 
 ``--quick`` uses the small preset (for a smoke test). Timings are wall-clock medians
@@ -50,7 +51,7 @@ from contextlib import nullcontext  # noqa: E402
 
 from parco import native  # noqa: E402
 from parco.config import TransformerConfig, VQConfig  # noqa: E402
-from parco.sampling import PRECISIONS, _part_parallel, decode_plan, per_part_layout, sample  # noqa: E402
+from parco.sampling import PRECISIONS, _part_parallel, decode_plan, draft_stats, per_part_layout, sample  # noqa: E402
 from parco.transformer import ParCoTransformer  # noqa: E402
 from parco.vqvae import ParCoVQVAE  # noqa: E402
 
@@ -159,11 +160,12 @@ def main() -> None:
         cond = torch.randn(B, cfg.cond_dim)
         reps = 1 if B > 1 else args.repeats   # the B > 1 references take minutes: once, no warm-up
         t_ref, c_ref, ref = timed(lambda: stacked_reference_sample(model, cond, n), reps, warmup=B == 1)
-        rows.append(("full recompute fp32 (stacked)", "torch", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb(), ""))
+        rows.append(("full recompute fp32 (stacked)", "torch", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb(), "",
+                     ""))
         if args.module_reference:
             t, c, res = timed(lambda: reference_sample(model, cond, n), reps, warmup=B == 1)
             rows.append(("full recompute fp32 (modules)", "torch", B, t, c, t_ref, c_ref, bool(torch.equal(res, ref)),
-                         peak_rss_mb(), ""))
+                         peak_rss_mb(), "", ""))
         modes = [(f"KV cache {p}", {"precision": p}, f"{weight_mb_per_step(model, p):.0f}") for p in PRECISIONS]
         if args.per_part:   # the layout before the stacked one, same run
             modes[:0] = [(f"KV {p} per-part plan", {"precision": p, "layout": per_part_layout},
@@ -183,22 +185,27 @@ def main() -> None:
                 seen.add((name, ran))
 
                 def run(kw=kw, layout=layout, backend=backend):
-                    with layout():
-                        return sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, backend=backend, **kw)
+                    with layout(), draft_stats() as st:
+                        return sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, backend=backend, **kw), st
 
-                t, c, res = timed(run, args.repeats)
-                rows.append((name, ran, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb(), mb))
+                t, c, (res, st) = timed(run, args.repeats)
+                acc = f"{st['accepted'] / st['rounds']:.1f} ({st['rounds']})" if st["rounds"] else ""
+                rows.append((name, ran, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb(), mb,
+                             acc))
     print()
     print(f"{'sampler':<30}{'backend':>8}{'B':>4}{'s/batch':>10}{'s/motion':>10}{'speed-up':>10}{'CPU s/mot':>11}"
-          f"{'CPU spd-up':>11}{'tokens/s':>10}{'tokens==ref':>13}{'peak RSS MB':>13}{'weights MB/step':>17}")
-    for name, ran, B, t, c, t_ref, c_ref, same, rss, mb in rows:
+          f"{'CPU spd-up':>11}{'tokens/s':>10}{'tokens==ref':>13}{'peak RSS MB':>13}{'weights MB/step':>17}"
+          f"{'accepted/round':>16}")
+    for name, ran, B, t, c, t_ref, c_ref, same, rss, mb, acc in rows:
         print(f"{name:<30}{ran:>8}{B:>4}{t:>10.3f}{t / B:>10.4f}{t_ref / t:>9.2f}x{c / B:>11.4f}{c_ref / c:>10.2f}x"
-              f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}{mb:>17}")
+              f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}{mb:>17}{acc:>16}")
     print(f"\nspeed-ups divide the time of 'full recompute fp32 (stacked)' (torch, same run, same B); "
           f"peak RSS is the process maximum so far (it holds the fp32 weights and every plan's copies: "
-          f"torch stacked fp32 / bf16 / int8, native packed fp32 / bf16, each ~4 / 2 / 1 bytes per weight, "
+          f"torch stacked fp32 / bf16, torch per-part int8, native packed fp32 / bf16 / int8, each ~4 / 2 / 1 bytes "
+          f"per weight, "
           f"{counts['trainable'] / 1e6:.0f} M weights); "
-          f"tokens/s counts part tokens ({cfg.n_parts} per step); load average at the end "
+          f"tokens/s counts part tokens ({cfg.n_parts} per step); accepted/round: draft tokens accepted per fp32 "
+          f"verify pass (of the last timed run; verify passes in brackets); load average at the end "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
 
 

@@ -1,15 +1,17 @@
 """Native decode kernels for ``parco.sampling`` (the C source is ``parco/native_decode.c``).
 
 At first use the source is compiled by gcc (``-O3 -march=native``, AVX-512; bf16 kernels where the
-CPU has AVX512-BF16) into ``$XDG_CACHE_HOME/parco_bridge/native/decode_<key>.so`` (``key``: a
+CPU has AVX512-BF16, int8 kernels where it has AVX512-VNNI) into ``$XDG_CACHE_HOME/parco_bridge/native/decode_<key>.so`` (``key``: a
 hash of source, flags, compiler version and CPU flags; ``parco.cbuild`` builds it atomically)
 and loaded with ctypes; later processes load the cached file. Without a compiler, on another
 CPU, or when gcc fails, one warning names the reason and the sampler keeps its torch path;
 ``status()`` says which. ``PARCO_NATIVE=0`` never builds (torch path); ``PARCO_NATIVE_CACHE``
-moves the cache folder.
+moves the cache folder; ``PARCO_NATIVE_WITHOUT=bf16,vnni`` builds without those instruction sets
+(``-mno-...``), as on a CPU that lacks them: the kernels then report ``has_bf16`` / ``has_vnni``
+False and those precisions run on the torch path (one warning, ``parco.sampling.resolve_backend``).
 
 The kernels (one call = one slice of parts on the calling thread; ctypes releases the GIL):
-batched GEMV / small GEMM over packed per-part weights in fp32 or bf16 with a fused epilogue
+batched GEMV / small GEMM over packed per-part weights in fp32, bf16 or int8 with a fused epilogue
 (bias, exact GELU, scaled residual), LayerNorm with per-part affine, the coordination input
 (concatenated other parts) and causal attention over the KV cache that also writes the new
 keys and values. See the C file for the packed layouts.
@@ -32,10 +34,12 @@ from parco import cbuild
 
 NATIVE_ENV = "PARCO_NATIVE"              # "0" (or off/no/false): never build, use the torch path
 NATIVE_CACHE_ENV = "PARCO_NATIVE_CACHE"  # cache folder (default $XDG_CACHE_HOME/parco_bridge/native)
+NATIVE_WITHOUT_ENV = "PARCO_NATIVE_WITHOUT"   # comma-separated of FEATURES: build without them
+FEATURES = {"bf16": "-mno-avx512bf16", "vnni": "-mno-avx512vnni"}   # (bf16 kernels, int8 kernels)
 CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-Wl,--no-undefined")
 LIBS = ("-lmvec", "-lm")                 # glibc's vector erff / expf (GELU, softmax)
 SOURCE = Path(__file__).with_name("native_decode.c")
-ABI = 5                                  # parco_abi() of a source this module can drive
+ABI = 6                                  # parco_abi() of a source this module can drive
 NB = 64                                  # column block of the packed weights (as in the C file)
 
 _log = logging.getLogger(__name__)
@@ -65,22 +69,31 @@ def _compiler_id(cc: str) -> str:
         return cc
 
 
+def _flags() -> tuple[str, ...]:
+    without = [f.strip().lower() for f in os.environ.get(NATIVE_WITHOUT_ENV, "").split(",") if f.strip()]
+    bad = [f for f in without if f not in FEATURES]
+    if bad:
+        raise ValueError(f"${NATIVE_WITHOUT_ENV} names {bad}; expected a comma-separated subset of {sorted(FEATURES)}")
+    return CFLAGS + tuple(FEATURES[f] for f in sorted(set(without)))
+
+
 def _build() -> tuple["Kernels | None", str]:
     if os.environ.get(NATIVE_ENV, "").strip().lower() in ("0", "no", "off", "false"):
         return None, f"off ({NATIVE_ENV}=0)"
+    flags = _flags()
     if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
         return None, f"not built on {platform.system()} {platform.machine()} (x86-64 Linux only)"
     cc = cbuild.find_compiler()
     if cc is None:
         return None, "no C compiler on PATH (set CC or install gcc)"
     src = SOURCE.read_text()
-    key = cbuild.source_key(src, " ".join(CFLAGS + LIBS), _compiler_id(cc), _cpu_id())
+    key = cbuild.source_key(src, " ".join(flags + LIBS), _compiler_id(cc), _cpu_id())
     lib = cache_dir() / f"decode_{key}.so"
     how = "cached"
     if not lib.is_file():
         _log.info("parco: compiling the native decode kernels once into %s", lib)
         try:
-            cbuild.compile_library(cc, src, CFLAGS, lib, LIBS, name="parco_decode")
+            cbuild.compile_library(cc, src, flags, lib, LIBS, name="parco_decode")
         except subprocess.CalledProcessError as exc:
             err = (exc.stderr or b"").decode(errors="replace").strip().splitlines()
             first = next((ln for ln in err if "error" in ln), err[0] if err else f"exit {exc.returncode}")
@@ -94,13 +107,14 @@ def _build() -> tuple["Kernels | None", str]:
         return None, f"load failed ({exc})"
     if kernels.abi != ABI:
         return None, f"library ABI {kernels.abi} != {ABI}"
-    return kernels, f"{how} ({lib.name}{', bf16' if kernels.has_bf16 else ', no AVX512-BF16'})"
+    isa = ", ".join([("bf16" if kernels.has_bf16 else "no AVX512-BF16"), ("int8" if kernels.has_vnni else "no AVX512-VNNI")])
+    return kernels, f"{how} ({lib.name}, {isa})"
 
 
 def kernels() -> "Kernels | None":
     """The loaded kernels (built at the first call of the process), or None (see ``status()``)."""
     with _LOCK:
-        if "status" not in _STATE:
+        if "kernels" not in _STATE:
             k, why = _build()
             _STATE.update(kernels=k, status=why)
             if k is None and not why.startswith("off"):
@@ -114,6 +128,16 @@ def status() -> str:
     return _STATE["status"]
 
 
+def warn_once(key: str, message: str) -> None:
+    """Log ``message`` as a warning once per process and build state (a fallback's reason)."""
+    with _LOCK:
+        said = _STATE.setdefault("warned", set())
+        if key in said:
+            return
+        said.add(key)
+    _log.warning(message)
+
+
 def _reset_for_tests() -> None:
     with _LOCK:
         _STATE.clear()
@@ -123,42 +147,65 @@ def _reset_for_tests() -> None:
 @dataclass(frozen=True)
 class Packed:
     """The (P, K, N) weights of one linear layer of every part, packed for the kernels."""
-    w: torch.Tensor              # (P, stride) float32 or bfloat16 (see native_decode.c)
+    w: torch.Tensor              # (P, stride) float32, bfloat16 or int8 (see native_decode.c)
     bias: torch.Tensor | None    # (P, N) float32
     K: int
     N: int
+    scale: torch.Tensor | None = None   # int8: (P, N padded to NB) float32 column scales
 
     @property
     def stride(self) -> int:
         return self.w.shape[1]
 
 
+I8_MAX_K = 4096                          # widest int8 input the int32 sums hold (as in the C file)
+
+
+def quantize_int8(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``w (P, K, N)`` -> int8 ``q`` and float32 ``scale (P, N)`` with ``w ~ q * scale`` per output
+    column (symmetric, ``scale = max|w| / 127``; an all-zero column gets scale 1)."""
+    amax = w.float().abs().amax(dim=1)
+    scale = torch.where(amax > 0, amax / 127.0, torch.ones_like(amax))
+    q = torch.round(w.float() / scale[:, None]).clamp_(-127, 127).to(torch.int8)
+    return q, scale
+
+
 def pack(w: torch.Tensor, bias: torch.Tensor | None, dtype: torch.dtype) -> Packed:
-    """``w (P, K, N)`` (``y = x @ w[p] + bias[p]``) in float32 or bfloat16 column blocks."""
+    """``w (P, K, N)`` (``y = x @ w[p] + bias[p]``) in float32, bfloat16 or int8 (per output column
+    scales, ``quantize_int8``) column blocks."""
     P, K, N = w.shape
     nb = -(-N // NB)
-    wp = F.pad(w.float(), (0, nb * NB - N)).to(dtype)
-    if dtype == torch.bfloat16:
+    scale = None
+    if dtype == torch.int8:
+        if K > I8_MAX_K:
+            raise ValueError(f"int8 packing takes input widths up to {I8_MAX_K} (int32 sums), got {K}")
+        q, s = quantize_int8(w)
+        wp = F.pad(q, (0, nb * NB - N))
+        scale = F.pad(s, (0, nb * NB - N), value=1.0).contiguous()
+    else:
+        wp = F.pad(w.float(), (0, nb * NB - N)).to(dtype)
+    if dtype in (torch.bfloat16, torch.int8):
         if K % 2:
-            raise ValueError(f"bf16 packing needs an even input width, got {K}")
+            raise ValueError(f"{'bf16' if dtype == torch.bfloat16 else 'int8'} packing needs an even input width, "
+                             f"got {K}")
         blocks = wp.view(P, K // 2, 2, nb, NB).permute(0, 3, 1, 4, 2)        # (P, nb, K/2, NB, 2)
     else:
         blocks = wp.view(P, K, nb, NB).permute(0, 2, 1, 3)                    # (P, nb, K, NB)
     b = None if bias is None else bias.detach().float().reshape(P, N).contiguous()
-    return Packed(blocks.contiguous().reshape(P, -1), b, K, N)
+    return Packed(blocks.contiguous().reshape(P, -1), b, K, N, scale)
 
 
 _F, _I, _L, _P = ctypes.c_float, ctypes.c_int, ctypes.c_long, ctypes.c_void_p
 
 
 class _Lin(ctypes.Structure):
-    _fields_ = [("w", _P), ("stride", _L), ("bias", _P), ("K", _I), ("N", _I)]
+    _fields_ = [("w", _P), ("stride", _L), ("bias", _P), ("scale", _P), ("K", _I), ("N", _I)]
 
 
 class LayerArgs(ctypes.Structure):
     """``layer_t`` of native_decode.c: one layer's weights (set once per plan, layer and part slice)
     and one step's activations (set per call)."""
-    _fields_ = ([(n, _I) for n in ("P", "p0", "Ps", "M", "B", "n", "pos", "H", "T", "d", "bf16", "n_fuse", "paper")]
+    _fields_ = ([(n, _I) for n in ("P", "p0", "Ps", "M", "B", "n", "pos", "H", "T", "d", "wtype", "n_fuse", "paper")]
                 + [(n, _F) for n in ("alpha", "eps_ln1", "eps_ln2", "eps_coord", "eps_next")]
                 + [(n, _P) for n in ("ln1_g", "ln1_b", "ln2_g", "ln2_b")]
                 + [(n, _Lin) for n in ("qkv", "proj", "fc", "fc2")]
@@ -167,7 +214,11 @@ class LayerArgs(ctypes.Structure):
 
 
 def _lin(p: Packed) -> _Lin:
-    return _Lin(p.w.data_ptr(), p.stride, None if p.bias is None else p.bias.data_ptr(), p.K, p.N)
+    return _Lin(p.w.data_ptr(), p.stride, None if p.bias is None else p.bias.data_ptr(),
+                None if p.scale is None else p.scale.data_ptr(), p.K, p.N)
+
+
+WTYPES = {torch.float32: 0, torch.bfloat16: 1, torch.int8: 2}   # layer_t.wtype
 
 
 def layer_args(P: int, p0: int, Ps: int, H: int, block: tuple, coord: tuple | None, next_norm: tuple | None,
@@ -176,7 +227,7 @@ def layer_args(P: int, p0: int, Ps: int, H: int, block: tuple, coord: tuple | No
     ``(g (P, d), b (P, d), eps)``, linears as ``Packed``), ``coord = (norm, [fuse Packed...])`` or None,
     ``next_norm``: the next layer's pre-fuse LayerNorm (code variant) or None."""
     ln1, qkv, proj, ln2, fc, fc2 = block
-    a = LayerArgs(P=P, p0=p0, Ps=Ps, H=H, d=qkv.K, bf16=int(qkv.w.dtype == torch.bfloat16), paper=int(paper),
+    a = LayerArgs(P=P, p0=p0, Ps=Ps, H=H, d=qkv.K, wtype=WTYPES[qkv.w.dtype], paper=int(paper),
                   alpha=alpha, eps_ln1=ln1[2], eps_ln2=ln2[2], ln1_g=ln1[0].data_ptr(), ln1_b=ln1[1].data_ptr(),
                   ln2_g=ln2[0].data_ptr(), ln2_b=ln2[1].data_ptr(), qkv=_lin(qkv), proj=_lin(proj), fc=_lin(fc),
                   fc2=_lin(fc2))
@@ -198,9 +249,10 @@ class Kernels:
     def __init__(self, lib: ctypes.CDLL):
         self.lib = lib
         for name, args, res in [
-            ("parco_abi", [], _I), ("parco_has_bf16", [], _I),
+            ("parco_abi", [], _I), ("parco_has_bf16", [], _I), ("parco_has_vnni", [], _I),
             ("parco_gemm_f32", [_I, _I, _I, _I, _P, _P, _L, _P, _I, _P, _F, _P], None),
             ("parco_gemm_bf16", [_I, _I, _I, _I, _P, _P, _L, _P, _I, _P, _F, _P], _I),
+            ("parco_gemm_i8", [_I, _I, _I, _I, _P, _P, _L, _P, _L, _P, _I, _P, _F, _P], _I),
             ("parco_layernorm", [_I, _I, _I, _P, _P, _P, _F, _P], None),
             ("parco_others", [_I, _I, _I, _I, _I, _P, _P], None),
             ("parco_attend", [_I, _I, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P], None),
@@ -210,6 +262,15 @@ class Kernels:
             fn.argtypes, fn.restype = args, res
         self.abi = lib.parco_abi()
         self.has_bf16 = bool(lib.parco_has_bf16())
+        self.has_vnni = bool(lib.parco_has_vnni())
+
+    def runs(self, precision: str) -> str | None:
+        """None where these kernels run weights of ``precision`` ("fp32", "bf16", "int8"), else why not."""
+        if precision == "bf16" and not self.has_bf16:
+            return "the bf16 kernels need AVX512-BF16 (not in this build)"
+        if precision == "int8" and not self.has_vnni:
+            return "the int8 kernels need AVX512-VNNI (not in this build)"
+        return None if precision in ("fp32", "bf16", "int8") else f"no native {precision} kernels"
 
     def gemm(self, x: torch.Tensor, lin: Packed, p0: int, gelu: bool = False, res: torch.Tensor | None = None,
              alpha: float = 1.0) -> torch.Tensor:
@@ -220,7 +281,15 @@ class Kernels:
         w = lin.w.data_ptr() + p0 * lin.stride * es
         b = None if lin.bias is None else lin.bias.data_ptr() + p0 * lin.N * 4
         r = None if res is None else res.data_ptr()
-        if lin.w.dtype == torch.bfloat16:
+        if lin.w.dtype == torch.int8:
+            sstride = lin.scale.shape[1]
+            rc = self.lib.parco_gemm_i8(Ps, M, K, lin.N, x.data_ptr(), w, lin.stride,
+                                        lin.scale.data_ptr() + p0 * sstride * 4, sstride, b, int(gelu), r, alpha,
+                                        y.data_ptr())
+            if rc:
+                raise MemoryError("native int8 gemm: no memory for the activation buffer") if rc == -1 else \
+                    RuntimeError(f"native int8 gemm refused K={K} (even, <= {I8_MAX_K}, AVX512-VNNI build)")
+        elif lin.w.dtype == torch.bfloat16:
             if self.lib.parco_gemm_bf16(Ps, M, K, lin.N, x.data_ptr(), w, lin.stride, b, int(gelu), r, alpha,
                                         y.data_ptr()):
                 raise MemoryError("native bf16 gemm: no memory for the activation buffer")
@@ -267,4 +336,5 @@ class Kernels:
         return out
 
 
-__all__ = ["kernels", "status", "pack", "Packed", "Kernels", "NATIVE_ENV", "NATIVE_CACHE_ENV"]
+__all__ = ["kernels", "status", "pack", "quantize_int8", "Packed", "Kernels", "warn_once", "NATIVE_ENV",
+           "NATIVE_CACHE_ENV", "NATIVE_WITHOUT_ENV", "FEATURES"]

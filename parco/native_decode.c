@@ -8,8 +8,12 @@
  * column blocks of NB = 64 (N padded with zero columns to a multiple of 64); block c holds
  *   fp32: K rows of 64 floats              (w[k][64c + j] at k*64 + j)
  *   bf16: K/2 rows of 64 pairs (k, k+1)    (w[k][64c + j] at (k/2)*128 + 2j + k%2)
+ *   int8: as bf16, one byte per weight     (w[k][64c + j] = round(W / scale[64c + j]), |.| <= 127)
  * so a column block streams from memory as one contiguous run, and the bf16 pairs are the
- * operand layout of vdpbf16ps (two products per lane, float32 accumulation).
+ * operand layout of vdpbf16ps (two products per lane, float32 accumulation); the int8 pairs,
+ * sign-extended to int16, that of vpdpwssd (AVX512-VNNI, int32 accumulation). int8 scales are
+ * per output column (padded to 64c); the activations of every row are quantised to int16 with a
+ * scale of their own (|q| <= I16_RANGE), so a row's result does not depend on the other rows.
  *
  * gemm epilogue, per output value: v = acc + bias; if gelu: v = gelu(v) (exact, erf);
  * if res: v = res + alpha * v.
@@ -30,10 +34,18 @@
 __m512 _ZGVeN16v_erff(__m512);   /* glibc libmvec: erff on 16 lanes */
 __m512 _ZGVeN16v_expf(__m512);   /* glibc libmvec: expf on 16 lanes */
 
-int parco_abi(void) { return 5; }
+int parco_abi(void) { return 6; }
 
 int parco_has_bf16(void) {
 #ifdef __AVX512BF16__
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+int parco_has_vnni(void) {
+#ifdef __AVX512VNNI__
     return 1;
 #else
     return 0;
@@ -45,6 +57,8 @@ typedef struct {
     const float *res;    /* rows of the residual (stride ldy) or NULL */
     float alpha;
     int gelu;
+    const float *wscale; /* int8: (N padded,) column scales of this part, else NULL */
+    const float *xscale; /* int8: the tile's row scales, else NULL */
 } epilogue;
 
 static inline __m512 gelu16(__m512 v) {
@@ -117,14 +131,15 @@ static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K,
 
 /* The tiles of part p: row tiles of up to MR_MAX rows, S_OF_MR blocks per tile. With one row tile
  * S blocks stream at once; with several, one block at a time serves every row tile (it stays in L2). */
-#define PART_TILES(TILE, XROW, LDX)                                                                     \
+#define PART_TILES(TILE, XROW, LDX, WSCALE, XSCALE)                                                     \
     do {                                                                                               \
         int group = M <= MR_MAX ? S_OF_MR[M] : 1;                                                      \
         for (int c0 = 0; c0 < nb; c0 += group)                                                         \
             for (int m0 = 0; m0 < M; m0 += MR_MAX) {                                                   \
                 int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;                                            \
                 size_t row = (size_t)p * M + m0;                                                       \
-                epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu}; \
+                epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu,  \
+                               WSCALE, XSCALE};                                                        \
                 for (int c = c0; c < c0 + group && c < nb;) {                                          \
                     int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];                               \
                     s = c0 + group - c < s ? c0 + group - c : s;                                       \
@@ -141,7 +156,7 @@ void parco_gemm_f32(int Ps, int M, int K, int N, const float *x, const float *w,
     int nb = (N + NB - 1) / NB;
     for (int p = 0; p < Ps; p++) {
         const float *wp = w + (size_t)p * wstride;
-        PART_TILES(tile_f32, x + row * K, K);
+        PART_TILES(tile_f32, x + row * K, K, NULL, NULL);
     }
 }
 
@@ -196,13 +211,93 @@ int parco_gemm_bf16(int Ps, int M, int K, int N, const float *x, const uint16_t 
         const float *xs = x + (size_t)p * M * K;
         for (size_t i = 0; i < need; i++) xbuf[i] = bf16_round(xs[i]);
         const uint16_t *wp = w + (size_t)p * wstride;
-        PART_TILES(tile_bf16, (const uint32_t *)(xbuf + (size_t)m0 * K), K / 2);
+        PART_TILES(tile_bf16, (const uint32_t *)(xbuf + (size_t)m0 * K), K / 2, NULL, NULL);
     }
     return 0;
 }
 #else
 int parco_gemm_bf16(int Ps, int M, int K, int N, const float *x, const uint16_t *w, long wstride,
                     const float *bias, int gelu, const float *res, float alpha, float *y) {
+    return -2;
+}
+#endif
+
+/* ---- int8 weights, int16 activations, int32 accumulation (vpdpwssd) ----------------------- */
+/* I16_RANGE * 127 * K < 2^31 for K <= I8_MAX_K (parco.native.pack refuses wider inputs) */
+#define I16_RANGE 4095
+#define I8_MAX_K 4096
+#ifdef __AVX512VNNI__
+static inline __attribute__((always_inline)) void tile_i8(int MR, int S, int K, const uint32_t *xp, long ldx,
+        const int8_t *w, float *y, long ldy, int c0, int N, const epilogue *ep) {
+    __m512i acc[MR_MAX][S_MAX][4];
+    UNROLL for (int r = 0; r < MR; r++)
+        for (int s = 0; s < S; s++)
+            for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_si512();
+    for (int kk = 0; kk < K / 2; kk++)
+        UNROLL for (int s = 0; s < S; s++) {
+            const int8_t *wr = w + ((size_t)s * K + (size_t)kk * 2) * NB;    /* 128 bytes: 2 lines */
+            __m512i wv[4];
+            for (int v = 0; v < 4; v++) wv[v] = _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i *)(wr + 32 * v)));
+            if (S == 1)   /* a second stream, as in tile_f32 */
+                for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + (size_t)K * NB + 64 * v), _MM_HINT_T1);
+            else
+                for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + 64 * v) + PF_AHEAD, _MM_HINT_T0);
+            UNROLL for (int r = 0; r < MR; r++) {
+                __m512i xb = _mm512_set1_epi32((int)xp[r * ldx + kk]);
+                for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_dpwssd_epi32(acc[r][s][v], xb, wv[v]);
+            }
+        }
+    __m512 f[MR_MAX][S_MAX][4];
+    UNROLL for (int r = 0; r < MR; r++)
+        for (int s = 0; s < S; s++)
+            for (int v = 0; v < 4; v++)
+                f[r][s][v] = _mm512_mul_ps(_mm512_cvtepi32_ps(acc[r][s][v]),
+                                           _mm512_mul_ps(_mm512_loadu_ps(ep->wscale + c0 + s * NB + 16 * v),
+                                                         _mm512_set1_ps(ep->xscale[r])));
+    for (int s = 0; s < S; s++) store_block(MR, f, s, y, ldy, c0 + s * NB, N, ep);
+}
+
+static __thread int16_t *qbuf;
+static __thread float *qscale;
+static __thread size_t qcap, qrows;
+
+/* y (Ps, M, N) = epilogue(x (Ps, M, K) @ (scale * W_p)); w: packed int8 parts, wstride bytes apart;
+ * scale (Ps, N padded to 64), sstride floats apart. Returns -1 without memory, -3 for a K it cannot sum. */
+int parco_gemm_i8(int Ps, int M, int K, int N, const float *x, const int8_t *w, long wstride, const float *scale,
+                  long sstride, const float *bias, int gelu, const float *res, float alpha, float *y) {
+    size_t need = (size_t)M * K;
+    int nb = (N + NB - 1) / NB;
+    if (K > I8_MAX_K || K % 2) return -3;
+    if (need > qcap) {
+        int16_t *nbuf = realloc(qbuf, need * sizeof(int16_t));
+        if (!nbuf) return -1;
+        qbuf = nbuf;
+        qcap = need;
+    }
+    if ((size_t)M > qrows) {
+        float *nsc = realloc(qscale, (size_t)M * sizeof(float));
+        if (!nsc) return -1;
+        qscale = nsc;
+        qrows = M;
+    }
+    for (int p = 0; p < Ps; p++) {
+        for (int m = 0; m < M; m++) {       /* per row: q = round(x / s), s = max|x| / I16_RANGE */
+            const float *xr = x + ((size_t)p * M + m) * K;
+            float amax = 0.0f;
+            for (int k = 0; k < K; k++) amax = fabsf(xr[k]) > amax ? fabsf(xr[k]) : amax;
+            float sc = amax > 0.0f ? amax / I16_RANGE : 1.0f, inv = 1.0f / sc;
+            qscale[m] = sc;
+            for (int k = 0; k < K; k++) qbuf[(size_t)m * K + k] = (int16_t)lrintf(xr[k] * inv);
+        }
+        const int8_t *wp = w + (size_t)p * wstride;
+        PART_TILES(tile_i8, (const uint32_t *)(qbuf + (size_t)m0 * K), K / 2, scale + (size_t)p * sstride,
+                   qscale + m0);
+    }
+    return 0;
+}
+#else
+int parco_gemm_i8(int Ps, int M, int K, int N, const float *x, const int8_t *w, long wstride, const float *scale,
+                  long sstride, const float *bias, int gelu, const float *res, float alpha, float *y) {
     return -2;
 }
 #endif
@@ -292,14 +387,15 @@ void parco_attend(int P_all, int p0, int Ps, int B, int n, int H, int hd, int T,
  * The same ops as the calls above, in one call: parco.sampling's per-layer hand-off is then one
  * C call per thread. Intermediate activations live in a per-thread scratch buffer. */
 typedef struct {
-    const void *w;           /* packed weights of all parts (float32 or bf16 by layer_t.bf16) */
+    const void *w;           /* packed weights of all parts (float32, bf16 or int8 by layer_t.wtype) */
     long stride;             /* elements from one part's weights to the next */
     const float *bias;       /* (P, N) or NULL */
+    const float *scale;      /* int8: (P, N padded to 64) column scales, else NULL */
     int K, N;
 } lin_t;
 
 typedef struct {
-    int P, p0, Ps, M, B, n, pos, H, T, d, bf16, n_fuse, paper;
+    int P, p0, Ps, M, B, n, pos, H, T, d, wtype, n_fuse, paper;   /* wtype: 0 fp32, 1 bf16, 2 int8 */
     float alpha, eps_ln1, eps_ln2, eps_coord, eps_next;
     const float *ln1_g, *ln1_b, *ln2_g, *ln2_b;
     lin_t qkv, proj, fc, fc2;
@@ -319,7 +415,12 @@ static __thread size_t scratch_cap;
 static int lin_run(const layer_t *a, const lin_t *l, const float *x, int gelu, const float *res, float alpha,
                    float *y) {
     const float *bias = l->bias ? l->bias + (size_t)a->p0 * l->N : NULL;
-    if (a->bf16)
+    if (a->wtype == 2) {
+        long sstride = (long)((l->N + NB - 1) / NB) * NB;
+        return parco_gemm_i8(a->Ps, a->M, l->K, l->N, x, (const int8_t *)l->w + (size_t)a->p0 * l->stride, l->stride,
+                             l->scale + (size_t)a->p0 * sstride, sstride, bias, gelu, res, alpha, y) ? -1 : 0;
+    }
+    if (a->wtype == 1)
         return parco_gemm_bf16(a->Ps, a->M, l->K, l->N, x, (const uint16_t *)l->w + (size_t)a->p0 * l->stride,
                                l->stride, bias, gelu, res, alpha, y);
     parco_gemm_f32(a->Ps, a->M, l->K, l->N, x, (const float *)l->w + (size_t)a->p0 * l->stride, l->stride,

@@ -180,9 +180,10 @@ class DecodePlan:
         # stacked layout: the parts' same-shaped weights of every layer stacked once, (P, in, out),
         # so a layer runs as one batched matmul per weight and one LayerNorm / GELU / attention call
         # over the (P, rows, d) activations (int8 has no batched fbgemm kernel: per part)
-        self.stacked = precision != "int8" if stacked is None else (stacked and precision != "int8")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        stackable = precision != "int8" or backend == "native"     # (native int8: packed, stacked)
+        self.stacked = stackable if stacked is None else (stacked and stackable)
         self.kernels = native.kernels() if backend == "native" else None
         if backend == "native" and not _native_fits(model, precision, self.stacked, self.kernels):
             raise ValueError(f"the native backend cannot run this plan ({precision}, stacked={self.stacked}, "
@@ -225,7 +226,7 @@ class DecodePlan:
     def _pack_native(self, parts, precision: str) -> None:
         """The stacked layout's weights packed for the native kernels (``parco.native``): the same
         (P, in, out) matrices cut into contiguous column blocks; LayerNorms as (P, d); heads float32."""
-        wdt = torch.bfloat16 if precision == "bf16" else torch.float32
+        wdt = {"fp32": torch.float32, "bf16": torch.bfloat16, "int8": torch.int8}[precision]
 
         def lin(w, b, dt=wdt):
             return native.pack(w, b, dt)
@@ -558,10 +559,10 @@ def _stacked_weights(cfg, parts, lin, ln) -> tuple:
 
 
 def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels) -> bool:
-    """Whether the native kernels can run a plan: stacked fp32 / bf16 (on a CPU with AVX512-BF16),
-    float32 weights on the CPU, even widths (bf16 pairs)."""
-    return (kernels is not None and stacked and precision in ("fp32", "bf16")
-            and (precision == "fp32" or kernels.has_bf16) and model.pos_table.device.type == "cpu"
+    """Whether the native kernels can run a plan: stacked fp32 / bf16 (AVX512-BF16) / int8
+    (AVX512-VNNI), float32 weights on the CPU, even widths (bf16 and int8 pairs)."""
+    return (kernels is not None and stacked and kernels.runs(precision) is None
+            and model.pos_table.device.type == "cpu"
             and all(p.dtype == torch.float32 for p in model.parameters()) and model.cfg.d_model % 2 == 0)
 
 
@@ -572,10 +573,14 @@ def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: s
     want = backend if backend is not None else (os.environ.get(BACKEND_ENV, "").strip().lower() or "native")
     if want not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {want!r} (argument or ${BACKEND_ENV})")
-    if want == "torch" or precision not in ("fp32", "bf16") or model.pos_table.device.type != "cpu":
+    if want == "torch" or precision not in PRECISIONS or model.pos_table.device.type != "cpu":
         return "torch"   # (no kernel build for a plan they could not run)
     stacked = getattr(_LAYOUT, "stacked", True)
-    return "native" if _native_fits(model, precision, stacked, native.kernels()) else "torch"
+    kernels = native.kernels()
+    why = None if kernels is None else kernels.runs(precision)
+    if why is not None:     # built, but without this precision's instructions: say so once
+        native.warn_once(f"precision {precision}", f"parco: {why}; {precision} sampling uses the torch path")
+    return "native" if _native_fits(model, precision, stacked, kernels) else "torch"
 
 
 def decode_plan(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> DecodePlan:
@@ -720,6 +725,24 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
     return SampleResult(out, lengths, model.part_names, all_logits)
 
 
+_DRAFT = threading.local()
+
+
+@contextmanager
+def draft_stats():
+    """Counts over the draft-decoding calls inside (this thread): ``{"rounds": verify passes over
+    proposals, "proposed": draft tokens proposed, "accepted": proposals equal to the verified token}``;
+    ``accepted / rounds`` is the mean acceptance per round (a batch counts a position as accepted
+    where every row's proposal was)."""
+    stats = {"rounds": 0, "proposed": 0, "accepted": 0}
+    before = getattr(_DRAFT, "stats", None)
+    _DRAFT.stats = stats
+    try:
+        yield stats
+    finally:
+        _DRAFT.stats = before
+
+
 def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: str, draft: str, draft_tokens: int,
                        max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool,
                        backend: str | None = None) -> SampleResult:
@@ -742,6 +765,7 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
     if draft_tokens < 1:
         raise ValueError(f"draft_tokens must be >= 1, got {draft_tokens}")
     verify, propose = decode_plan(model, precision, backend), decode_plan(model, draft, backend)
+    stats = getattr(_DRAFT, "stats", None)
     B, P, dev, end = cond.shape[0], cfg.n_parts, cond.device, cfg.end_id
     cache_v, cache_d = verify.new_cache(B), propose.new_cache(B)
     lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
@@ -766,6 +790,8 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
                 logits = logits.clone()
                 logits[..., end] = float("-inf")
             tok = logits.argmax(dim=-1)
+            if stats is not None and j < len(proposals) and bool(torch.equal(tok, proposals[j])):
+                stats["accepted"] += 1
             ended = (tok == end).any(dim=1)
             lengths[active[ended]] = k
             live = ~ended
@@ -795,7 +821,11 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
                 break
         feed = torch.stack([tok] + proposals[:-1], dim=2)                 # (B, P, g)
         pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
+        if stats is not None:
+            stats["rounds"] += 1
+            stats["proposed"] += len(proposals)
 
 
-__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "PRECISIONS",
+__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "draft_stats",
+           "PRECISIONS",
            "BACKENDS", "BACKEND_ENV", "OFFICIAL_EMPTY_CODE"]

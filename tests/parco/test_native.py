@@ -31,12 +31,13 @@ def fresh_state(monkeypatch, tmp_path):
     native._reset_for_tests()
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.int8])
 @pytest.mark.parametrize("M", [1, 2, 7, 13])
-@pytest.mark.parametrize("K, N", [(256, 768), (96, 513), (32, 96)])
+@pytest.mark.parametrize("K, N", [(256, 768), (96, 513), (32, 96), (1280, 256)])
 def test_gemm_with_its_epilogue_equals_torch(kernels, dtype, M, K, N):
-    if dtype == torch.bfloat16 and not kernels.has_bf16:
-        pytest.skip("no AVX512-BF16")
+    why = kernels.runs({torch.float32: "fp32", torch.bfloat16: "bf16", torch.int8: "int8"}[dtype])
+    if why:
+        pytest.skip(why)
     g = torch.Generator().manual_seed(M * 1000 + N)
     P, p0, Ps = 6, 2, 3
     w, b = torch.randn(P, K, N, generator=g) * 0.1, torch.randn(P, N, generator=g)
@@ -45,6 +46,11 @@ def test_gemm_with_its_epilogue_equals_torch(kernels, dtype, M, K, N):
     xs, ws = x[p0:p0 + Ps], w[p0:p0 + Ps]
     if dtype == torch.bfloat16:                                   # bf16-rounded operands, float32 sums
         xs, ws = xs.bfloat16().float(), ws.bfloat16().float()
+    elif dtype == torch.int8:       # int8 weights per column, int16 activations per row, exact int32 sums
+        q, scale = native.quantize_int8(w)
+        ws = (q.float() * scale[:, None])[p0:p0 + Ps]
+        step = xs.abs().amax(-1, keepdim=True) / 4095
+        xs = torch.round(xs * (1.0 / step)) * step
     lin_out = torch.baddbmm(b[p0:p0 + Ps, None], xs, ws)
     plain = kernels.gemm(x[p0:p0 + Ps].contiguous(), lin, p0)
     fused = kernels.gemm(x[p0:p0 + Ps].contiguous(), lin, p0, gelu=True, res=res[p0:p0 + Ps].contiguous(), alpha=0.7)
@@ -52,9 +58,19 @@ def test_gemm_with_its_epilogue_equals_torch(kernels, dtype, M, K, N):
     torch.testing.assert_close(fused, res[p0:p0 + Ps] + 0.7 * F.gelu(lin_out), atol=2e-5, rtol=1e-5)
 
 
-def test_bf16_packing_needs_an_even_input_width():
-    with pytest.raises(ValueError, match="even input width"):
-        native.pack(torch.zeros(2, 3, 16), None, torch.bfloat16)
+def test_bf16_and_int8_packing_need_an_even_input_width_int8_one_it_can_sum():
+    for dtype in (torch.bfloat16, torch.int8):
+        with pytest.raises(ValueError, match="even input width"):
+            native.pack(torch.zeros(2, 3, 16), None, dtype)
+    with pytest.raises(ValueError, match="input widths up to 4096"):
+        native.pack(torch.zeros(1, 4098, 16), None, torch.int8)
+
+
+def test_int8_quantisation_is_per_output_column():
+    w = torch.tensor([[[1.0, 0.0, -2.0], [-0.25, 0.0, 0.5]]])        # (P=1, K=2, N=3); column 1 all zero
+    q, scale = native.quantize_int8(w)
+    assert torch.equal(scale, torch.tensor([[1 / 127, 1.0, 2 / 127]]))
+    assert torch.equal(q, torch.tensor([[[127, 0, -127], [-32, 0, 32]]], dtype=torch.int8))   # (-31.75, 31.75)
 
 
 def test_layernorm_others_and_attention_equal_torch(kernels):
@@ -118,7 +134,8 @@ def test_without_kernels_the_sampler_runs_the_torch_path(fresh_state, monkeypatc
 def test_backend_choice(kernels, monkeypatch):
     model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
     assert decode_plan(model).backend == "native"                         # the default where it builds
-    assert decode_plan(model, "int8").backend == "torch"                  # no native int8 kernels
+    assert decode_plan(model, "int8").backend == ("native" if kernels.has_vnni else "torch")
+    assert decode_plan(model, "int8", "torch").stacked is False          # torch int8: per part (fbgemm)
     monkeypatch.setenv(BACKEND_ENV, "torch")
     assert decode_plan(model).backend == "torch"
     assert decode_plan(model, backend="native").backend == "native"      # the argument wins
@@ -161,3 +178,31 @@ def test_a_native_bf16_plan_runs_many_row_steps_on_torch_bf16(kernels):
     assert plan._stacked_built and plan.backend == "native"
     assert plan.step_backend(B) == "torch" and plan.step_backend(B - 1) == "native"
     torch.testing.assert_close(outs[0], outs[1], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("without", ["vnni", "bf16"])
+def test_a_build_without_an_instruction_set_runs_that_precision_on_torch(fresh_state, monkeypatch, caplog, without):
+    """``PARCO_NATIVE_WITHOUT`` builds as for a CPU that lacks the instructions: that precision (and a
+    draft in it) falls back to the torch path with one warning naming the reason; fp32 stays native."""
+    monkeypatch.setenv(native.NATIVE_WITHOUT_ENV, without)
+    if native.kernels() is None:
+        pytest.skip(f"native decode kernels unavailable: {native.status()}")
+    precision = {"vnni": "int8", "bf16": "bf16"}[without]
+    model = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8)).eval()
+    cond = torch.randn(1, 8, generator=torch.Generator().manual_seed(0))
+    with caplog.at_level(logging.WARNING, logger="parco.native"):
+        assert native.kernels().runs(precision) is not None
+        assert {"vnni": "no AVX512-VNNI", "bf16": "no AVX512-BF16"}[without] in native.status()
+        assert resolve_backend(model, precision, "native") == "torch"
+        got = sample(model, cond, max_tokens=6, draft=precision, backend="native")
+        sample(model, cond, max_tokens=6, precision=precision, backend="native")
+    warned = [r.getMessage() for r in caplog.records if r.name == "parco.native"]
+    assert len(warned) == 1 and {"vnni": "AVX512-VNNI", "bf16": "AVX512-BF16"}[without] in warned[0]
+    assert resolve_backend(model, "fp32", "native") == "native"
+    assert torch.equal(got.tokens, sample(model, cond, max_tokens=6, backend="torch").tokens)
+
+
+def test_an_unknown_instruction_set_to_leave_out_is_an_error(fresh_state, monkeypatch):
+    monkeypatch.setenv(native.NATIVE_WITHOUT_ENV, "avx9")
+    with pytest.raises(ValueError, match="PARCO_NATIVE_WITHOUT"):
+        native.kernels()
