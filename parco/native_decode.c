@@ -59,6 +59,7 @@ typedef struct {
     int gelu;
     const float *wscale; /* int8: (N padded,) column scales of this part, else NULL */
     const float *xscale; /* int8: the tile's row scales, else NULL */
+    int pf_every, pf_phase;   /* one-block tiles: prefetch the next block's rows k = pf_phase (mod pf_every) */
 } epilogue;
 
 static inline __m512 gelu16(__m512 v) {
@@ -105,12 +106,15 @@ static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K,
     UNROLL for (int r = 0; r < MR; r++)
         for (int s = 0; s < S; s++)
             for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_ps();
+    int pf = ep->pf_phase + 1;
     for (int k = 0; k < K; k++)
         UNROLL for (int s = 0; s < S; s++) {
             __m512 wv[4];
             for (int v = 0; v < 4; v++) wv[v] = _mm512_loadu_ps(w + ((size_t)s * K + k) * NB + 16 * v);
-            if (S == 1)   /* a second stream: the next block's row k (paper weights, 8 rows: 98 -> 71 ms) */
+            if (S == 1 && --pf == 0) {   /* a second stream: the next block's row k (paper weights, 8 rows: 98 -> 71 ms) */
+                pf = ep->pf_every;
                 for (int v = 0; v < 4; v++) _mm_prefetch((const char *)(w + ((size_t)K + k) * NB + 16 * v), _MM_HINT_T1);
+            }
             UNROLL for (int r = 0; r < MR; r++) {
                 __m512 xb = _mm512_set1_ps(x[r * ldx + k]);
                 for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_fmadd_ps(xb, wv[v], acc[r][s][v]);
@@ -130,16 +134,19 @@ static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K,
     case 41: FN(5, 1, __VA_ARGS__); break; default: FN(6, 1, __VA_ARGS__); }
 
 /* The tiles of part p: row tiles of up to MR_MAX rows, S_OF_MR blocks per tile. With one row tile
- * S blocks stream at once; with several, one block at a time serves every row tile (it stays in L2). */
+ * S blocks stream at once; with several, one block at a time serves every row tile (it stays in L2)
+ * and each of the T row tiles prefetches every T-th row of the next block, so the next block streams
+ * in during all of this block's tiles instead of during the first one only (fp32, 650 MB of paper
+ * weight shapes, one thread: 16 rows 87 -> 76 ms, 32 rows 129 -> 109, 49 rows 177 -> 155; 1 row same). */
 #define PART_TILES(TILE, XROW, LDX, WSCALE, XSCALE)                                                     \
     do {                                                                                               \
-        int group = M <= MR_MAX ? S_OF_MR[M] : 1;                                                      \
+        int group = M <= MR_MAX ? S_OF_MR[M] : 1, n_tiles = (M + MR_MAX - 1) / MR_MAX;                 \
         for (int c0 = 0; c0 < nb; c0 += group)                                                         \
             for (int m0 = 0; m0 < M; m0 += MR_MAX) {                                                   \
                 int mr = M - m0 < MR_MAX ? M - m0 : MR_MAX;                                            \
                 size_t row = (size_t)p * M + m0;                                                       \
                 epilogue ep = {bias ? bias + (size_t)p * N : NULL, res ? res + row * N : NULL, alpha, gelu,  \
-                               WSCALE, XSCALE};                                                        \
+                               WSCALE, XSCALE, n_tiles, m0 / MR_MAX};                                  \
                 for (int c = c0; c < c0 + group && c < nb;) {                                          \
                     int s = nb - c < S_OF_MR[mr] ? nb - c : S_OF_MR[mr];                               \
                     s = c0 + group - c < s ? c0 + group - c : s;                                       \
@@ -168,15 +175,19 @@ static inline __attribute__((always_inline)) void tile_bf16(int MR, int S, int K
     UNROLL for (int r = 0; r < MR; r++)
         for (int s = 0; s < S; s++)
             for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_ps();
+    int pf = ep->pf_phase + 1;
     for (int kk = 0; kk < K / 2; kk++)
         UNROLL for (int s = 0; s < S; s++) {
             __m512bh wv[4];
             for (int v = 0; v < 4; v++)
                 wv[v] = (__m512bh)_mm512_loadu_si512((const void *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v));
-            if (S == 1)   /* a second stream, as in tile_f32 */
-                for (int v = 0; v < 4; v++)
-                    _mm_prefetch((const char *)(w + ((size_t)K + (size_t)kk * 2) * NB + 32 * v), _MM_HINT_T1);
-            else          /* several streams: each prefetches ahead of its own loads */
+            if (S == 1) {   /* a second stream, as in tile_f32 */
+                if (--pf == 0) {
+                    pf = ep->pf_every;
+                    for (int v = 0; v < 4; v++)
+                        _mm_prefetch((const char *)(w + ((size_t)K + (size_t)kk * 2) * NB + 32 * v), _MM_HINT_T1);
+                }
+            } else        /* several streams: each prefetches ahead of its own loads */
                 for (int v = 0; v < 4; v++)
                     _mm_prefetch((const char *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v) + PF_AHEAD,
                                  _MM_HINT_T0);
@@ -233,14 +244,18 @@ static inline __attribute__((always_inline)) void tile_i8(int MR, int S, int K, 
     UNROLL for (int r = 0; r < MR; r++)
         for (int s = 0; s < S; s++)
             for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_setzero_si512();
+    int pf = ep->pf_phase + 1;
     for (int kk = 0; kk < K / 2; kk++)
         UNROLL for (int s = 0; s < S; s++) {
             const int8_t *wr = w + ((size_t)s * K + (size_t)kk * 2) * NB;    /* 128 bytes: 2 lines */
             __m512i wv[4];
             for (int v = 0; v < 4; v++) wv[v] = _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i *)(wr + 32 * v)));
-            if (S == 1)   /* a second stream, as in tile_f32 */
-                for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + (size_t)K * NB + 64 * v), _MM_HINT_T1);
-            else
+            if (S == 1) {   /* a second stream, as in tile_f32 */
+                if (--pf == 0) {
+                    pf = ep->pf_every;
+                    for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + (size_t)K * NB + 64 * v), _MM_HINT_T1);
+                }
+            } else
                 for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + 64 * v) + PF_AHEAD, _MM_HINT_T0);
             UNROLL for (int r = 0; r < MR; r++) {
                 __m512i xb = _mm512_set1_epi32((int)xp[r * ldx + kk]);
