@@ -5,7 +5,8 @@ B = 1 sampling of ``parco.load_default()`` (small preset, the model stops on its
 fp32, then with each draft of ``--drafts`` (``sample(..., draft=X, draft_tokens=k)``: X proposes,
 one fp32 pass verifies) and in the plain reduced precisions. Prints per mode how many prompts give
 exactly the fp32 greedy tokens and lengths, and for the drafts the mean number of draft tokens
-accepted per verify round (``parco.sampling.draft_stats``) beside the same on a randomly
+accepted per verify round and the share of proposed tokens accepted (``parco.sampling.draft_stats``;
+a round also ends at End, so short motions cap the first) beside the same on a randomly
 initialised model of the same preset (End masked, 50 tokens, as in ``benchmarks/sampler.py``).
 
     python benchmarks/draft_trained.py [--prompts 300] [--drafts int8,bf16] [--draft-tokens 16]
@@ -50,7 +51,7 @@ def run(model: ParCoTransformer, conds: torch.Tensor, drafts: list[str], k: int,
     length = {} if fixed is None else {"max_tokens": fixed, "min_tokens": fixed}
     modes = [(f"{d} draft k={k}", {"draft": d, "draft_tokens": k}) for d in drafts]
     modes += [(f"plain {d}", {"precision": d}) for d in drafts]
-    res = {name: {"same": 0, "accepted": 0, "rounds": 0, "s": 0.0} for name, _ in modes}
+    res = {name: {"same": 0, "accepted": 0, "rounds": 0, "proposed": 0, "s": 0.0} for name, _ in modes}
     res["fp32"] = {"same": len(conds), "tokens": 0, "s": 0.0}
     for b in range(len(conds)):
         c = conds[b:b + 1]
@@ -67,16 +68,19 @@ def run(model: ParCoTransformer, conds: torch.Tensor, drafts: list[str], k: int,
             r["same"] += bool(torch.equal(got.tokens, ref.tokens) and torch.equal(got.lengths, ref.lengths))
             r["accepted"] += st["accepted"]
             r["rounds"] += st["rounds"]
+            r["proposed"] += st["proposed"]
     return res
 
 
 def report(title: str, res: dict, n: int) -> None:
     print(f"\n{title}: {n} prompts, {res['fp32']['tokens'] / n:.1f} tokens per prompt on average (fp32 greedy)")
-    print(f"{'mode':<20}{'== fp32 greedy':>16}{'accepted/round':>16}{'rounds/prompt':>15}{'s/prompt':>10}")
+    print(f"{'mode':<20}{'== fp32 greedy':>16}{'accepted/round':>16}{'accepted/proposed':>19}{'rounds/prompt':>15}"
+          f"{'s/prompt':>10}")
     for name, r in res.items():
         acc = f"{r['accepted'] / r['rounds']:.2f}" if r.get("rounds") else ""
+        rate = f"{r['accepted'] / r['proposed']:.3f}" if r.get("proposed") else ""
         rounds = f"{r['rounds'] / n:.2f}" if "rounds" in r and "draft" in name else ""
-        print(f"{name:<20}{r['same']:>10}/{n:<5}{acc:>16}{rounds:>15}{r['s'] / n:>10.3f}")
+        print(f"{name:<20}{r['same']:>10}/{n:<5}{acc:>16}{rate:>19}{rounds:>15}{r['s'] / n:>10.3f}")
 
 
 def main() -> None:

@@ -31,8 +31,8 @@ and bf16 the plan stacks the six parts' same-shaped weights of every layer once 
 ``(P, in, out)`` copies (the ModuleDict stays the owner; the plan is a cache), so a layer
 runs one batched matmul per weight and one LayerNorm / GELU / attention call over the
 ``(P, rows, d)`` activations instead of one per part (paper preset, quiet: B = 1 fp32
-2.68 -> 1.97 s per motion); int8 (no batched fbgemm kernel) and steps with dropout run per
-part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side by side). Plans are cached per model and precision and rebuilt when
+2.68 -> 1.97 s per motion); torch int8 (no batched fbgemm kernel; native int8 is stacked) and
+steps with dropout run per part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side by side). Plans are cached per model and precision and rebuilt when
 any parameter changes (tensor identity, storage or in-place version), so training
 loops can call ``sample`` between optimiser steps. ``precision``:
 
@@ -42,9 +42,11 @@ loops can call ``sample`` between optimiser steps. ``precision``:
   activations, biases, LayerNorms, the KV cache, the condition projection and the
   heads stay float32.
 * ``"int8"``: the same matmuls with weights quantised per output channel to int8 (a
-  quarter of the bytes), activations quantised per call (fbgemm dynamic quantisation,
-  7-bit range). With B > 1 the activation scale is shared by the rows of a batch, so a
-  sample's tokens can depend on its batch mates.
+  quarter of the bytes). Native backend: activations quantised per row to int16, int32
+  sums (AVX512-VNNI), so a row does not depend on its batch mates. Torch backend (per part):
+  activations quantised per call (fbgemm dynamic quantisation, 7-bit range); with B > 1 the
+  activation scale is shared by the rows of a batch, so a sample's tokens can depend on its
+  batch mates.
 
 The reduced-precision modes are approximations. The trained embedded model has greedy
 decisions with top-2 logit margins near 1e-3, below their logit error, so they keep every
@@ -56,19 +58,23 @@ over all of them (n positions at once, so the fp32 weights are read once per rou
 of once per token) verifies them; tokens are accepted up to the first one that differs
 from the verified argmax, which replaces it. The result is the plain greedy result of
 ``precision`` (logits equal up to float32 rounding). With B > 1 a round advances by the
-smallest acceptance among the rows, so it pays off at B = 1.
+smallest acceptance among the rows, so it pays off at B = 1. The cheapest draft is the
+native int8 plan (a quarter of fp32's weight bytes per step); the trained embedded model
+accepts about as many of its proposals per round as random weights do (docs/results.md).
+``draft_stats()`` counts rounds and accepted proposals.
 
-**Backends.** A stacked fp32 / bf16 plan on the CPU runs on the ``"native"`` backend by default:
+**Backends.** A stacked fp32 / bf16 / int8 plan on the CPU runs on the ``"native"`` backend by default:
 ``parco.native`` compiles C kernels at first use (gcc ``-O3 -march=native``, cached on disk) and
 each layer of a step is one C call per part slice (coordination input, FuseMLP, LayerNorms,
 attention over the KV cache, the matmuls over weights packed into contiguous column blocks, with
 bias, GELU and residual fused into them; bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
-float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; steps of
+float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; int8 via AVX512-VNNI
+``vpdpwssd``; steps of
 ``NATIVE_BF16_MAX_ROWS`` or more rows run torch's bf16 ops, so bf16 tokens can depend on the
 batch, as int8 tokens do). fp32 native is
 token-exact with the full recompute (logits within float32 rounding). ``"torch"`` is the torch-op
-path above; it is used where the kernels cannot run (no compiler, no AVX-512, int8, per-part
-layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
+path above; it is used where the kernels cannot run (no compiler, no AVX-512, bf16 without
+AVX512-BF16 or int8 without AVX512-VNNI (one warning each), per-part layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
 (``resolve_backend``; ``DecodePlan.backend`` says which ran).
 
 **Threads.** On the CPU one small matrix-vector product runs on one core (MKL does not
@@ -569,7 +575,8 @@ def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels
 def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> str:
     """The backend a plan of ``model`` in ``precision`` uses: ``backend`` (default ``$PARCO_SAMPLER_BACKEND``,
     else ``"native"``), or ``"torch"`` where the native kernels cannot run it (no compiler, no AVX-512,
-    int8, per-part layout, not on the CPU; ``parco.native.status()`` says why)."""
+    bf16 without AVX512-BF16, int8 without AVX512-VNNI, per-part layout, not on the CPU;
+    ``parco.native.status()`` says why)."""
     want = backend if backend is not None else (os.environ.get(BACKEND_ENV, "").strip().lower() or "native")
     if want not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {want!r} (argument or ${BACKEND_ENV})")
