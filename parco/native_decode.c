@@ -99,6 +99,13 @@ static inline __attribute__((always_inline)) void store_block(int MR, __m512 acc
     }
 }
 
+/* One-block tiles prefetch the next block's row k at every pf_every-th k (see PART_TILES); pf counts down. */
+static inline __attribute__((always_inline)) int pf_due(int *pf, const epilogue *ep) {
+    if (--*pf) return 0;
+    *pf = ep->pf_every;
+    return 1;
+}
+
 /* ---- fp32 ------------------------------------------------------------------------------ */
 static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K, const float *x, long ldx,
         const float *w, float *y, long ldy, int c0, int N, const epilogue *ep) {
@@ -111,10 +118,8 @@ static inline __attribute__((always_inline)) void tile_f32(int MR, int S, int K,
         UNROLL for (int s = 0; s < S; s++) {
             __m512 wv[4];
             for (int v = 0; v < 4; v++) wv[v] = _mm512_loadu_ps(w + ((size_t)s * K + k) * NB + 16 * v);
-            if (S == 1 && --pf == 0) {   /* a second stream: the next block's row k (paper weights, 8 rows: 98 -> 71 ms) */
-                pf = ep->pf_every;
+            if (S == 1 && pf_due(&pf, ep))   /* a second stream: the next block's row k (paper weights, 8 rows: 98 -> 71 ms) */
                 for (int v = 0; v < 4; v++) _mm_prefetch((const char *)(w + ((size_t)K + k) * NB + 16 * v), _MM_HINT_T1);
-            }
             UNROLL for (int r = 0; r < MR; r++) {
                 __m512 xb = _mm512_set1_ps(x[r * ldx + k]);
                 for (int v = 0; v < 4; v++) acc[r][s][v] = _mm512_fmadd_ps(xb, wv[v], acc[r][s][v]);
@@ -182,11 +187,9 @@ static inline __attribute__((always_inline)) void tile_bf16(int MR, int S, int K
             for (int v = 0; v < 4; v++)
                 wv[v] = (__m512bh)_mm512_loadu_si512((const void *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v));
             if (S == 1) {   /* a second stream, as in tile_f32 */
-                if (--pf == 0) {
-                    pf = ep->pf_every;
+                if (pf_due(&pf, ep))
                     for (int v = 0; v < 4; v++)
                         _mm_prefetch((const char *)(w + ((size_t)K + (size_t)kk * 2) * NB + 32 * v), _MM_HINT_T1);
-                }
             } else        /* several streams: each prefetches ahead of its own loads */
                 for (int v = 0; v < 4; v++)
                     _mm_prefetch((const char *)(w + ((size_t)s * K + (size_t)kk * 2) * NB + 32 * v) + PF_AHEAD,
@@ -251,10 +254,8 @@ static inline __attribute__((always_inline)) void tile_i8(int MR, int S, int K, 
             __m512i wv[4];
             for (int v = 0; v < 4; v++) wv[v] = _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i *)(wr + 32 * v)));
             if (S == 1) {   /* a second stream, as in tile_f32 */
-                if (--pf == 0) {
-                    pf = ep->pf_every;
+                if (pf_due(&pf, ep))
                     for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + (size_t)K * NB + 64 * v), _MM_HINT_T1);
-                }
             } else
                 for (int v = 0; v < 2; v++) _mm_prefetch((const char *)(wr + 64 * v) + PF_AHEAD, _MM_HINT_T0);
             UNROLL for (int r = 0; r < MR; r++) {

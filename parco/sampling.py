@@ -266,14 +266,20 @@ class DecodePlan:
     def step(self, tok: torch.Tensor | None, cond: torch.Tensor | None, cache, pos: int,
              dropout: float = 0.0) -> torch.Tensor:
         """Positions ``pos .. pos+n-1``: the condition token (``pos == 0``, ``cond (B, cond_dim)``,
-        n = 1) or the ids ``tok (B, P, n)``. Writes their keys/values into ``cache``; returns
-        logits ``(B, P, n, K+1)`` float32."""
+        n = 1; with ``tok (B, P, m)`` too, those ids follow it at positions 1..m, n = 1 + m) or the
+        ids ``tok (B, P, n)``. Writes their keys/values into ``cache``; returns logits
+        ``(B, P, n, K+1)`` float32."""
         cfg = self.cfg
         P, d = cfg.n_parts, cfg.d_model
         if pos == 0:
             cond = cond.float()
             xs = [f(cond) + self.pos[0] for f in self.cond]               # P x (B, d)
             B, n = cond.shape[0], 1
+            if tok is not None and tok.shape[2]:                          # ids at positions 1..m after it
+                m = tok.shape[2]
+                x = F.embedding((tok + self.offsets[:, None]).transpose(0, 1), self.tok) + self.pos[1:1 + m]
+                xs = [torch.cat([c[:, None], t], 1).reshape(B * (1 + m), d) for c, t in zip(xs, x.unbind(0))]
+                n = 1 + m
         else:
             B, _, n = tok.shape
             x = F.embedding((tok + self.offsets[:, None]).transpose(0, 1), self.tok) + self.pos[pos:pos + n]
@@ -758,7 +764,10 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
     Invariant at the top of a round: token k of every running row is decided, and both caches
     hold exactly the inputs up to token k-1 (positions 0..k). The draft proposes tokens
     k+1..k+g from its own cache; one verify pass feeds [token k, proposals k+1..k+g-1] at
-    positions k+1..k+g and yields the verified logits of tokens k+1..k+g. Tokens are decided
+    positions k+1..k+g and yields the verified logits of tokens k+1..k+g. The first round
+    (k = -1) starts at the condition: the draft proposes tokens 0..g-1, and one verify pass
+    feeds [condition, proposals 0..g-2] at positions 0..g-1 (no pass of its own for the
+    condition, which saves one full read of the verify weights per sample). Tokens are decided
     from the verified logits in order; the round ends after the first token that differs from
     the proposal in any running row (the caches are then valid up to it, as the invariant
     requires; later cache positions are overwritten before they are read)."""
@@ -782,10 +791,9 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
     steps = 0
     if max_tokens == 0:
         return SampleResult(out[:, :, :0], lengths, model.part_names, kept)
-    pending = verify.step(None, cond, cache_v, 0)                        # (B, P, 1, K+1): token 0
-    propose.step(None, cond, cache_d, 0)
     proposals: list[torch.Tensor] = []
-    k = -1
+    pending = torch.empty(B, P, 0, cfg.n_outputs, device=dev)
+    k, tok = -1, None                     # tok None: the round starts at the condition (token 0)
     while True:
         for j in range(pending.shape[2]):                               # decide tokens k+1, k+2, ...
             k += 1
@@ -819,15 +827,20 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         g = min(draft_tokens, max_tokens - 1 - k)
         proposals, inp = [], tok
         for j in range(g):
-            dl = propose.step(inp[:, :, None], None, cache_d, k + 1 + j)[:, :, 0]
+            dl = propose.step(None if inp is None else inp[:, :, None], cond if inp is None else None, cache_d,
+                              k + 1 + j)[:, :, 0]
             if k + 1 + j < min_tokens:
                 dl[..., end] = float("-inf")
             inp = dl.argmax(dim=-1)
             proposals.append(inp)
             if bool((inp == end).any()):
                 break
-        feed = torch.stack([tok] + proposals[:-1], dim=2)                 # (B, P, g)
-        pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
+        if tok is None:    # the first round: the condition and proposals 0..g-2 in one pass, tokens 0..g-1
+            feed = torch.stack(proposals[:-1], dim=2) if len(proposals) > 1 else None
+            pending = verify.step(feed, cond, cache_v, 0)
+        else:
+            feed = torch.stack([tok] + proposals[:-1], dim=2)             # (B, P, g)
+            pending = verify.step(feed, None, cache_v, k + 1)              # tokens k+1 .. k+g
         if stats is not None:
             stats["rounds"] += 1
             stats["proposed"] += len(proposals)

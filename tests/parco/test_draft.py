@@ -56,7 +56,7 @@ def test_native_int8_plan_is_close_to_fp32_and_its_rows_are_independent(model):
 
 @pytest.mark.parametrize("draft, backend", [("int8", "native"), ("bf16", "torch")])
 def test_draft_stats_count_the_rounds_and_the_accepted_tokens(model, draft, backend):
-    """With End masked every sample has L tokens: token 0 comes from the condition pass, every round
+    """With End masked every sample has L tokens: every round (the first one from the condition)
     decides its accepted proposals plus at most one verified correction."""
     if backend == "native":
         need_native_int8(model)
@@ -64,8 +64,8 @@ def test_draft_stats_count_the_rounds_and_the_accepted_tokens(model, draft, back
     cond = torch.randn(1, COND, generator=torch.Generator().manual_seed(3))
     with draft_stats() as st:
         sample(model, cond, max_tokens=L, min_tokens=L, draft=draft, draft_tokens=k, backend=backend)
-    assert st["rounds"] >= -(-(L - 1) // k) and st["accepted"] <= st["proposed"] <= k * st["rounds"]
-    assert L - 1 - st["rounds"] <= st["accepted"] <= L - 1
+    assert st["rounds"] >= -(-L // k) and st["accepted"] <= st["proposed"] <= k * st["rounds"]
+    assert L - st["rounds"] <= st["accepted"] <= L
     with draft_stats() as again:
         sample(model, cond, max_tokens=L, min_tokens=L, backend=backend)
     assert again == {"rounds": 0, "proposed": 0, "accepted": 0}       # plain sampling has no rounds
