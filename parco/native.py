@@ -39,7 +39,7 @@ FEATURES = {"bf16": "-mno-avx512bf16", "vnni": "-mno-avx512vnni"}   # (bf16 kern
 CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-Wl,--no-undefined")
 LIBS = ("-lmvec", "-lm")                 # glibc's vector erff / expf (GELU, softmax)
 SOURCE = Path(__file__).with_name("native_decode.c")
-ABI = 6                                  # parco_abi() of a source this module can drive
+ABI = 7                                  # parco_abi() of a source this module can drive
 NB = 64                                  # column block of the packed weights (as in the C file)
 
 _log = logging.getLogger(__name__)
@@ -213,6 +213,11 @@ class LayerArgs(ctypes.Structure):
                 + [(n, _P) for n in ("x", "src", "kv", "out", "src_next")])
 
 
+class Barrier(ctypes.Structure):
+    """``parco_barrier`` of native_decode.c: where the part slices' threads meet between layers."""
+    _fields_ = [("count", _I), ("gen", _I), ("n", _I), ("failed", _I)]
+
+
 def _lin(p: Packed) -> _Lin:
     return _Lin(p.w.data_ptr(), p.stride, None if p.bias is None else p.bias.data_ptr(),
                 None if p.scale is None else p.scale.data_ptr(), p.K, p.N)
@@ -257,6 +262,7 @@ class Kernels:
             ("parco_others", [_I, _I, _I, _I, _I, _P, _P], None),
             ("parco_attend", [_I, _I, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P], None),
             ("parco_layer", [ctypes.POINTER(LayerArgs)], _I),
+            ("parco_layers", [ctypes.POINTER(LayerArgs), _I, ctypes.POINTER(Barrier)], _I),
         ]:
             fn = getattr(lib, name)
             fn.argtypes, fn.restype = args, res
@@ -313,19 +319,20 @@ class Kernels:
         self.lib.parco_others(P, p0, Ps, M, D, src.data_ptr(), out.data_ptr())
         return out
 
-    def layer(self, a: LayerArgs, x: torch.Tensor, src: torch.Tensor | None, kv: torch.Tensor, B: int, n: int,
-              pos: int, next_src: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """One layer of the parts ``a.p0 ..`` on ``x (Ps, B*n, d)``: returns the new streams and, with
-        ``next_src``, the next layer's coordination input (their pre-fuse LayerNorm)."""
-        out = torch.empty_like(x)
-        nxt = torch.empty_like(x) if next_src else None
-        a = LayerArgs.from_buffer_copy(a)      # the fixed part stays untouched (concurrent samplers)
-        a.M, a.B, a.n, a.pos, a.T = x.shape[1], B, n, pos, kv.shape[4]
-        a.x, a.src, a.kv, a.out = x.data_ptr(), None if src is None else src.data_ptr(), kv.data_ptr(), out.data_ptr()
-        a.src_next = None if nxt is None else nxt.data_ptr()
-        if self.lib.parco_layer(ctypes.byref(a)):
-            raise MemoryError("native decode layer: no memory for its scratch buffer")
-        return out, nxt
+    def layers(self, calls: list, B: int, n: int, pos: int, barrier: Barrier) -> None:
+        """Several layers of one part slice in one C call: ``calls`` per layer ``(a, x, src, kv, out, nxt)``
+        (``a``: the fixed ``LayerArgs``; ``x``, ``out``, ``nxt``: this slice's rows of shared buffers,
+        ``src``: every part's coordination input or None). Every slice's thread calls this with the same
+        ``barrier`` (``Barrier(n=threads)``); they meet after each layer but the last."""
+        arr = (LayerArgs * len(calls))()
+        for j, (fixed, x, src, kv, out, nxt) in enumerate(calls):
+            a = arr[j]
+            ctypes.memmove(ctypes.addressof(a), ctypes.addressof(fixed), ctypes.sizeof(LayerArgs))
+            a.M, a.B, a.n, a.pos, a.T = x.shape[1], B, n, pos, kv.shape[4]
+            a.x, a.src, a.kv, a.out = x.data_ptr(), None if src is None else src.data_ptr(), kv.data_ptr(), out.data_ptr()
+            a.src_next = None if nxt is None else nxt.data_ptr()
+        if self.lib.parco_layers(arr, len(calls), ctypes.byref(barrier)):
+            raise MemoryError("native decode layers: no memory for a scratch buffer")
 
     def attend(self, qkv: torch.Tensor, kv: torch.Tensor, p0: int, B: int, n: int, pos: int) -> torch.Tensor:
         """``qkv (Ps, B*n, 3d)`` at positions ``pos..pos+n-1``; ``kv (2, P, B, H, T, hd)`` (written)."""
@@ -336,5 +343,5 @@ class Kernels:
         return out
 
 
-__all__ = ["kernels", "status", "pack", "quantize_int8", "Packed", "Kernels", "warn_once", "NATIVE_ENV",
+__all__ = ["kernels", "status", "pack", "quantize_int8", "Packed", "Kernels", "Barrier", "warn_once", "NATIVE_ENV",
            "NATIVE_CACHE_ENV", "NATIVE_WITHOUT_ENV", "FEATURES"]

@@ -20,6 +20,7 @@
  */
 #include <immintrin.h>
 #include <math.h>
+#include <sched.h>
 #include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -34,7 +35,7 @@
 __m512 _ZGVeN16v_erff(__m512);   /* glibc libmvec: erff on 16 lanes */
 __m512 _ZGVeN16v_expf(__m512);   /* glibc libmvec: expf on 16 lanes */
 
-int parco_abi(void) { return 6; }
+int parco_abi(void) { return 7; }
 
 int parco_has_bf16(void) {
 #ifdef __AVX512BF16__
@@ -488,4 +489,36 @@ int parco_layer(const layer_t *a) {
         parco_layernorm(Ps, M, d, a->out, a->next_g + (size_t)p0 * d, a->next_b + (size_t)p0 * d, a->eps_next,
                         a->src_next);
     return 0;
+}
+
+/* ---- several layers in one call per part slice ----------------------------------------------
+ * Every slice's thread calls parco_layers with its own layer_t per layer (outputs in buffers
+ * shared by the slices); after each layer but the last the threads meet at a spinning barrier,
+ * since layer i+1's coordination input is every slice's output of layer i. One hand-off per step
+ * instead of one per layer (a sleeping thread's wake-up per layer cost more than the spin). A
+ * slice that fails keeps meeting the barrier (no thread hangs) and every slice returns -1. */
+typedef struct {
+    int count, gen, n, failed;   /* zeroed by the caller; n: threads that meet */
+} parco_barrier;
+
+static void barrier_wait(parco_barrier *b) {
+    int g = __atomic_load_n(&b->gen, __ATOMIC_ACQUIRE);
+    if (__atomic_add_fetch(&b->count, 1, __ATOMIC_ACQ_REL) == b->n) {
+        __atomic_store_n(&b->count, 0, __ATOMIC_RELAXED);
+        __atomic_store_n(&b->gen, g + 1, __ATOMIC_RELEASE);
+        return;
+    }
+    for (long spins = 0; __atomic_load_n(&b->gen, __ATOMIC_ACQUIRE) == g; spins++) {
+        _mm_pause();
+        if (spins > 1000) sched_yield();   /* ~0.1 ms: the other thread may have lost its core, let it run */
+    }
+}
+
+int parco_layers(const layer_t *a, int n_layers, parco_barrier *b) {
+    for (int i = 0; i < n_layers; i++) {
+        if (!__atomic_load_n(&b->failed, __ATOMIC_ACQUIRE) && parco_layer(&a[i]))
+            __atomic_store_n(&b->failed, 1, __ATOMIC_RELEASE);
+        if (i + 1 < n_layers) barrier_wait(b);
+    }
+    return __atomic_load_n(&b->failed, __ATOMIC_ACQUIRE) ? -1 : 0;
 }

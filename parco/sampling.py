@@ -348,20 +348,14 @@ class DecodePlan:
         if self.kernels is not None and not native_step and not self._stacked_built:
             with torch.no_grad():      # a native bf16 plan's first many-row step (before the threads start)
                 self._stack(self._parts, self.precision)
-        if native_step:                # one C call per layer and slice (native.Kernels.layer)
-            more = self.n_coord is not None and cfg.fuse_variant != "paper"
+        if native_step:                # one C call per step and slice (native.Kernels.layers)
+            return self._step_native(x, B, n, pos, cache, slices)
 
-            def run_layer(i, sl, x, src):
-                y, nxt = self.kernels.layer(self._layer_call(i, sl), x, src, cache[i], B, n, pos, more and i < last)
-                if i == last:
-                    return self._head_native(y, sl), None
-                return y, nxt if nxt is not None else self._src_native(y, i + 1, sl)
-        else:
-            def run_layer(i, sl, x, src):
-                y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
-                if i == last:
-                    return self._head_stacked(y, sl), None
-                return y, self._src_stacked(y, i + 1, sl)
+        def run_layer(i, sl, x, src):
+            y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
+            if i == last:
+                return self._head_stacked(y, sl), None
+            return y, self._src_stacked(y, i + 1, sl)
         src = None      # layer 0 has no coordination step; each layer returns the next one's input
         for i in range(cfg.n_layers):
             outs: list = [None] * workers
@@ -378,6 +372,32 @@ class DecodePlan:
                 run(0)
                 x, src = outs[0]
         return x.view(P, B, n, -1).transpose(0, 1)
+
+    def _step_native(self, x: torch.Tensor, B: int, n: int, pos: int, cache, slices) -> torch.Tensor:
+        """Every layer of a step in one C call per part slice (``native.Kernels.layers``; the slices'
+        threads meet between layers in C): layer i reads ``streams[i]`` and the coordination input
+        ``srcs[i]`` (every part's), writes ``streams[i + 1]`` and (code variant) ``srcs[i + 1]``."""
+        cfg = self.cfg
+        P, L = cfg.n_parts, cfg.n_layers
+        streams = [x] + [torch.empty_like(x) for _ in range(L)]
+        code = self.n_coord is not None and cfg.fuse_variant != "paper"
+        srcs = [None] + ([torch.empty_like(x) for _ in range(1, L)] if code else
+                         streams[1:L] if self.n_coord is not None else [None] * (L - 1))
+        barrier = native.Barrier(n=len(slices))
+        heads: list = [None] * len(slices)
+
+        def run(g):
+            sl = slices[g]
+            calls = [(self._layer_call(i, sl), streams[i][sl], srcs[i], cache[i], streams[i + 1][sl],
+                      srcs[i + 1][sl] if code and i + 1 < L else None) for i in range(L)]
+            self.kernels.layers(calls, B, n, pos, barrier)
+            heads[g] = self._head_native(streams[L][sl], sl)
+
+        if len(slices) > 1:
+            _run_groups(lambda gs: [run(g) for g in gs], len(slices))
+        else:
+            run(0)
+        return torch.cat(heads).view(P, B, n, -1).transpose(0, 1)
 
     def _head_stacked(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
         return self._mm(self._lns(x, self.s_ln_f, sl), self.s_head, sl)
@@ -424,13 +444,6 @@ class DecodePlan:
                 self.n_coord[i] if i and self.n_coord is not None else None, nxt, cfg.alpha,
                 cfg.fuse_variant == "paper")
         return a
-
-    def _src_native(self, x: torch.Tensor, layer: int, sl: slice) -> torch.Tensor | None:
-        if self.n_coord is None or layer >= self.cfg.n_layers:
-            return None
-        if self.cfg.fuse_variant == "paper":
-            return x
-        return self.kernels.layernorm(x, *self.n_coord[layer][0], sl.start)
 
     def _head_native(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
         k = self.kernels
