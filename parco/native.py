@@ -13,8 +13,10 @@ False and those precisions run on the torch path (one warning, ``parco.sampling.
 The kernels (one call = one slice of parts on the calling thread; ctypes releases the GIL):
 batched GEMV / small GEMM over packed per-part weights in fp32, bf16 or int8 with a fused epilogue
 (bias, exact GELU, scaled residual), LayerNorm with per-part affine, the coordination input
-(concatenated other parts) and causal attention over the KV cache that also writes the new
-keys and values. See the C file for the packed layouts.
+(concatenated other parts), causal attention over the KV cache that also writes the new
+keys and values, one whole layer, and all layers of a step (``Kernels.layers``: the part slices'
+threads meet at a spinning barrier between layers, one hand-off per step). See the C file for the
+packed layouts.
 """
 from __future__ import annotations
 

@@ -401,8 +401,8 @@ void parco_attend(int P_all, int p0, int Ps, int B, int n, int H, int hd, int T,
 }
 
 /* ---- one whole layer (coordination step, then the block) for the parts p0..p0+Ps-1 ----------
- * The same ops as the calls above, in one call: parco.sampling's per-layer hand-off is then one
- * C call per thread. Intermediate activations live in a per-thread scratch buffer. */
+ * The same ops as the calls above, in one call (parco_layers runs all layers of a step). Intermediate
+ * activations live in a per-thread scratch buffer. */
 typedef struct {
     const void *w;           /* packed weights of all parts (float32, bf16 or int8 by layer_t.wtype) */
     long stride;             /* elements from one part's weights to the next */

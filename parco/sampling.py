@@ -65,9 +65,9 @@ accepts about as many of its proposals per round as random weights do (docs/resu
 
 **Backends.** A stacked fp32 / bf16 / int8 plan on the CPU runs on the ``"native"`` backend by default:
 ``parco.native`` compiles C kernels at first use (gcc ``-O3 -march=native``, cached on disk) and
-each layer of a step is one C call per part slice (coordination input, FuseMLP, LayerNorms,
+a whole step is one C call per part slice (every layer: coordination input, FuseMLP, LayerNorms,
 attention over the KV cache, the matmuls over weights packed into contiguous column blocks, with
-bias, GELU and residual fused into them; bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
+bias, GELU and residual fused into them; the slices' threads meet at a barrier in C between layers); bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
 float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; int8 via AVX512-VNNI
 ``vpdpwssd``; steps of
 ``NATIVE_BF16_MAX_ROWS`` or more rows run torch's bf16 ops, so bf16 tokens can depend on the
@@ -429,7 +429,7 @@ class DecodePlan:
         y = self._mm(F.gelu(self._mm(self._lns(x, ln2, sl), fc, sl)), fc2, sl)
         return x + y
 
-    # ----- native kernels: the stacked layout's ops, one C call per layer over the parts ``sl`` ---
+    # ----- native kernels: the stacked layout's ops, one C call per step over the parts ``sl`` ----
     def _layer_call(self, i: int, sl: slice):
         """The fixed arguments of layer i over the parts ``sl`` (built once per plan and slice)."""
         key = (i, sl.start, sl.stop)
