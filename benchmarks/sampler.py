@@ -8,7 +8,7 @@ reference run in the same process, tokens/s (part tokens: 6 per step), peak RSS,
 whether the greedy tokens equal the fp32 reference's. "CPU s" is process CPU time (both
 threads), less sensitive to other load than wall time.
 
-    python benchmarks/sampler.py [--threads 2] [--repeats 3] [--batches 1,32] [--drafts int8,bf16]
+    python benchmarks/sampler.py [--threads 2] [--repeats 3] [--stat median|min] [--batches 1,32] [--drafts int8,bf16]
                                  [--draft-tokens 8,32] [--backends native,torch] [--quick] [--per-part]
                                  [--module-reference]
 
@@ -26,7 +26,8 @@ are the fp32 ones by construction; ``accepted/round`` is the mean number of draf
 fp32 pass accepted per round, ``parco.sampling.draft_stats``, with the rounds in brackets). ``--per-part`` adds ``KV fp32|bf16 per-part plan``: the torch plan layout
 before the stacked one (``per_part_layout``). The "backend" column is the one that ran.
 
-``--quick`` uses the small preset (for a smoke test). Timings are wall-clock medians
+``--quick`` uses the small preset (for a smoke test). Timings are wall-clock medians (``--stat min``:
+minima, wall and CPU separately)
 (the B > 1 full-recompute reference runs once, without warm-up: it takes minutes); on a
 shared machine they vary with other load (the script prints the load average).
 
@@ -88,7 +89,7 @@ def stacked_reference_sample(model: ParCoTransformer, cond: torch.Tensor, n_toke
     return idx
 
 
-def timed(fn, repeats: int, warmup: bool = True):
+def timed(fn, repeats: int, warmup: bool = True, stat=statistics.median):
     if warmup:
         fn()
     times, cpu, out = [], [], None
@@ -97,7 +98,7 @@ def timed(fn, repeats: int, warmup: bool = True):
         out = fn()
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
-    return statistics.median(times), statistics.median(cpu), out
+    return stat(times), stat(cpu), out
 
 
 def weight_mb_per_step(model: ParCoTransformer, precision: str) -> float:
@@ -122,6 +123,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--stat", choices=("median", "min"), default="median",
+                    help="statistic of the repeats (min: the run least disturbed by other load on a shared machine)")
     ap.add_argument("--batches", default="1,32", help="comma-separated batch sizes")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--per-part", action="store_true",
@@ -134,6 +137,7 @@ def main() -> None:
                     help="also time the full recompute through the per-part modules (the official code's structure)")
     args = ap.parse_args()
     backends = [b for b in args.backends.split(",") if b]
+    stat = {"median": statistics.median, "min": min}[args.stat]
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     preset = "small" if args.quick else "paper"
@@ -159,11 +163,11 @@ def main() -> None:
     for B in (int(b) for b in args.batches.split(",")):
         cond = torch.randn(B, cfg.cond_dim)
         reps = 1 if B > 1 else args.repeats   # the B > 1 references take minutes: once, no warm-up
-        t_ref, c_ref, ref = timed(lambda: stacked_reference_sample(model, cond, n), reps, warmup=B == 1)
+        t_ref, c_ref, ref = timed(lambda: stacked_reference_sample(model, cond, n), reps, B == 1, stat)
         rows.append(("full recompute fp32 (stacked)", "torch", B, t_ref, c_ref, t_ref, c_ref, True, peak_rss_mb(), "",
                      ""))
         if args.module_reference:
-            t, c, res = timed(lambda: reference_sample(model, cond, n), reps, warmup=B == 1)
+            t, c, res = timed(lambda: reference_sample(model, cond, n), reps, B == 1, stat)
             rows.append(("full recompute fp32 (modules)", "torch", B, t, c, t_ref, c_ref, bool(torch.equal(res, ref)),
                          peak_rss_mb(), "", ""))
         modes = [(f"KV cache {p}", {"precision": p}, f"{weight_mb_per_step(model, p):.0f}") for p in PRECISIONS]
@@ -188,7 +192,7 @@ def main() -> None:
                     with layout(), draft_stats() as st:
                         return sample(model, cond, greedy=True, max_tokens=n, min_tokens=n, backend=backend, **kw), st
 
-                t, c, (res, st) = timed(run, args.repeats)
+                t, c, (res, st) = timed(run, args.repeats, stat=stat)
                 acc = f"{st['accepted'] / st['rounds']:.1f} ({st['rounds']})" if st["rounds"] else ""
                 rows.append((name, ran, B, t, c, t_ref, c_ref, bool(torch.equal(res.tokens, ref)), peak_rss_mb(), mb,
                              acc))
@@ -199,7 +203,8 @@ def main() -> None:
     for name, ran, B, t, c, t_ref, c_ref, same, rss, mb, acc in rows:
         print(f"{name:<30}{ran:>8}{B:>4}{t:>10.3f}{t / B:>10.4f}{t_ref / t:>9.2f}x{c / B:>11.4f}{c_ref / c:>10.2f}x"
               f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}{mb:>17}{acc:>16}")
-    print(f"\nspeed-ups divide the time of 'full recompute fp32 (stacked)' (torch, same run, same B); "
+    print(f"\ntimes: {args.stat} of {args.repeats} runs (B = 1); "
+          f"speed-ups divide the time of 'full recompute fp32 (stacked)' (torch, same run, same B); "
           f"peak RSS is the process maximum so far (it holds the fp32 weights and every plan's copies: "
           f"torch stacked fp32 / bf16, torch per-part int8, native packed fp32 / bf16 / int8, each ~4 / 2 / 1 bytes "
           f"per weight, "
