@@ -33,8 +33,8 @@ and bf16 the plan stacks the six parts' same-shaped weights of every layer once 
 ``(P, in, out)`` copies (the ModuleDict stays the owner; the plan is a cache), so a layer
 runs one batched matmul per weight and one LayerNorm / GELU / attention call over the
 ``(P, rows, d)`` activations instead of one per part (paper preset, quiet: B = 1 fp32
-2.68 -> 1.97 s per motion); int8 (no batched fbgemm kernel) and steps with dropout run per
-part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side by side). Plans are cached per model and precision and rebuilt when
+2.68 -> 1.97 s per motion); torch int8 (no batched fbgemm kernel; native int8 is stacked) and
+steps with dropout run per part. ``per_part_layout()`` builds and uses the per-part layout (benchmark side by side). Plans are cached per model and precision and rebuilt when
 any parameter changes (tensor identity, storage or in-place version), so training
 loops can call ``sample`` between optimiser steps. ``precision``:
 
@@ -44,9 +44,11 @@ loops can call ``sample`` between optimiser steps. ``precision``:
   activations, biases, LayerNorms, the KV cache, the condition projection and the
   heads stay float32.
 * ``"int8"``: the same matmuls with weights quantised per output channel to int8 (a
-  quarter of the bytes), activations quantised per call (fbgemm dynamic quantisation,
-  7-bit range). With B > 1 the activation scale is shared by the rows of a batch, so a
-  sample's tokens can depend on its batch mates.
+  quarter of the bytes). Native backend: activations quantised per row to int16, int32
+  sums (AVX512-VNNI), so a row does not depend on its batch mates. Torch backend (per part):
+  activations quantised per call (fbgemm dynamic quantisation, 7-bit range); with B > 1 the
+  activation scale is shared by the rows of a batch, so a sample's tokens can depend on its
+  batch mates.
 
 The reduced-precision modes are approximations. The trained embedded model has greedy
 decisions with top-2 logit margins near 1e-3, below their logit error, so they keep every
@@ -58,19 +60,23 @@ over all of them (n positions at once, so the fp32 weights are read once per rou
 of once per token) verifies them; tokens are accepted up to the first one that differs
 from the verified argmax, which replaces it. The result is the plain greedy result of
 ``precision`` (logits equal up to float32 rounding). With B > 1 a round advances by the
-smallest acceptance among the rows, so it pays off at B = 1.
+smallest acceptance among the rows, so it pays off at B = 1. The cheapest draft is the
+native int8 plan (a quarter of fp32's weight bytes per step); the trained embedded model
+accepts about as many of its proposals per round as random weights do (docs/results.md).
+``draft_stats()`` counts rounds and accepted proposals.
 
-**Backends.** A stacked fp32 / bf16 plan on the CPU runs on the ``"native"`` backend by default:
+**Backends.** A stacked fp32 / bf16 / int8 plan on the CPU runs on the ``"native"`` backend by default:
 ``parco.native`` compiles C kernels at first use (gcc ``-O3 -march=native``, cached on disk) and
-each layer of a step is one C call per part slice (coordination input, FuseMLP, LayerNorms,
+a whole step is one C call per part slice (every layer: coordination input, FuseMLP, LayerNorms,
 attention over the KV cache, the matmuls over weights packed into contiguous column blocks, with
-bias, GELU and residual fused into them; bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
-float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; steps of
+bias, GELU and residual fused into them; the slices' threads meet at a barrier in C between layers); bf16 via AVX512-BF16 ``vdpbf16ps`` with float32 sums and
+float32 outputs, where the torch bf16 path rounds matmul outputs to bfloat16; int8 via AVX512-VNNI
+``vpdpwssd``; steps of
 ``NATIVE_BF16_MAX_ROWS`` or more rows run torch's bf16 ops, so bf16 tokens can depend on the
 batch, as int8 tokens do). fp32 native is
 token-exact with the full recompute (logits within float32 rounding). ``"torch"`` is the torch-op
-path above; it is used where the kernels cannot run (no compiler, no AVX-512, int8, per-part
-layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
+path above; it is used where the kernels cannot run (no compiler, no AVX-512, bf16 without
+AVX512-BF16 or int8 without AVX512-VNNI (one warning each), per-part layout, dropout steps, GPU) and chosen by ``backend="torch"`` or ``PARCO_SAMPLER_BACKEND=torch``
 (``resolve_backend``; ``DecodePlan.backend`` says which ran).
 
 **Threads.** On the CPU one small matrix-vector product runs on one core (MKL does not
@@ -183,9 +189,10 @@ class DecodePlan:
         # stacked layout: the parts' same-shaped weights of every layer stacked once, (P, in, out),
         # so a layer runs as one batched matmul per weight and one LayerNorm / GELU / attention call
         # over the (P, rows, d) activations (int8 has no batched fbgemm kernel: per part)
-        self.stacked = precision != "int8" if stacked is None else (stacked and precision != "int8")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        stackable = precision != "int8" or backend == "native"     # (native int8: packed, stacked)
+        self.stacked = stackable if stacked is None else (stacked and stackable)
         self.kernels = native.kernels() if backend == "native" else None
         if backend == "native" and not _native_fits(model, precision, self.stacked, self.kernels):
             raise ValueError(f"the native backend cannot run this plan ({precision}, stacked={self.stacked}, "
@@ -228,7 +235,7 @@ class DecodePlan:
     def _pack_native(self, parts, precision: str) -> None:
         """The stacked layout's weights packed for the native kernels (``parco.native``): the same
         (P, in, out) matrices cut into contiguous column blocks; LayerNorms as (P, d); heads float32."""
-        wdt = torch.bfloat16 if precision == "bf16" else torch.float32
+        wdt = {"fp32": torch.float32, "bf16": torch.bfloat16, "int8": torch.int8}[precision]
 
         def lin(w, b, dt=wdt):
             return native.pack(w, b, dt)
@@ -262,14 +269,20 @@ class DecodePlan:
     def step(self, tok: torch.Tensor | None, cond: torch.Tensor | None, cache, pos: int,
              dropout: float = 0.0) -> torch.Tensor:
         """Positions ``pos .. pos+n-1``: the condition token (``pos == 0``, ``cond (B, cond_dim)``,
-        n = 1) or the ids ``tok (B, P, n)``. Writes their keys/values into ``cache``; returns
-        logits ``(B, P, n, K+1)`` float32."""
+        n = 1; with ``tok (B, P, m)`` too, those ids follow it at positions 1..m, n = 1 + m) or the
+        ids ``tok (B, P, n)``. Writes their keys/values into ``cache``; returns logits
+        ``(B, P, n, K+1)`` float32."""
         cfg = self.cfg
         P, d = cfg.n_parts, cfg.d_model
         if pos == 0:
             cond = cond.float()
             xs = [f(cond) + self.pos[0] for f in self.cond]               # P x (B, d)
             B, n = cond.shape[0], 1
+            if tok is not None and tok.shape[2]:                          # ids at positions 1..m after it
+                m = tok.shape[2]
+                x = F.embedding((tok + self.offsets[:, None]).transpose(0, 1), self.tok) + self.pos[1:1 + m]
+                xs = [torch.cat([c[:, None], t], 1).reshape(B * (1 + m), d) for c, t in zip(xs, x.unbind(0))]
+                n = 1 + m
         else:
             B, _, n = tok.shape
             x = F.embedding((tok + self.offsets[:, None]).transpose(0, 1), self.tok) + self.pos[pos:pos + n]
@@ -338,20 +351,14 @@ class DecodePlan:
         if self.kernels is not None and not native_step and not self._stacked_built:
             with torch.no_grad():      # a native bf16 plan's first many-row step (before the threads start)
                 self._stack(self._parts, self.precision)
-        if native_step:                # one C call per layer and slice (native.Kernels.layer)
-            more = self.n_coord is not None and cfg.fuse_variant != "paper"
+        if native_step:                # one C call per step and slice (native.Kernels.layers)
+            return self._step_native(x, B, n, pos, cache, slices)
 
-            def run_layer(i, sl, x, src):
-                y, nxt = self.kernels.layer(self._layer_call(i, sl), x, src, cache[i], B, n, pos, more and i < last)
-                if i == last:
-                    return self._head_native(y, sl), None
-                return y, nxt if nxt is not None else self._src_native(y, i + 1, sl)
-        else:
-            def run_layer(i, sl, x, src):
-                y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
-                if i == last:
-                    return self._head_stacked(y, sl), None
-                return y, self._src_stacked(y, i + 1, sl)
+        def run_layer(i, sl, x, src):
+            y = self._layer_stacked(i, sl, x, src, B, n, pos, mask, cache)
+            if i == last:
+                return self._head_stacked(y, sl), None
+            return y, self._src_stacked(y, i + 1, sl)
         src = None      # layer 0 has no coordination step; each layer returns the next one's input
         for i in range(cfg.n_layers):
             outs: list = [None] * workers
@@ -368,6 +375,32 @@ class DecodePlan:
                 run(0)
                 x, src = outs[0]
         return x.view(P, B, n, -1).transpose(0, 1)
+
+    def _step_native(self, x: torch.Tensor, B: int, n: int, pos: int, cache, slices) -> torch.Tensor:
+        """Every layer of a step in one C call per part slice (``native.Kernels.layers``; the slices'
+        threads meet between layers in C): layer i reads ``streams[i]`` and the coordination input
+        ``srcs[i]`` (every part's), writes ``streams[i + 1]`` and (code variant) ``srcs[i + 1]``."""
+        cfg = self.cfg
+        P, L = cfg.n_parts, cfg.n_layers
+        streams = [x] + [torch.empty_like(x) for _ in range(L)]
+        code = self.n_coord is not None and cfg.fuse_variant != "paper"
+        srcs = [None] + ([torch.empty_like(x) for _ in range(1, L)] if code else
+                         streams[1:L] if self.n_coord is not None else [None] * (L - 1))
+        barrier = native.Barrier(n=len(slices))
+        heads: list = [None] * len(slices)
+
+        def run(g):
+            sl = slices[g]
+            calls = [(self._layer_call(i, sl), streams[i][sl], srcs[i], cache[i], streams[i + 1][sl],
+                      srcs[i + 1][sl] if code and i + 1 < L else None) for i in range(L)]
+            self.kernels.layers(calls, B, n, pos, barrier)
+            heads[g] = self._head_native(streams[L][sl], sl)
+
+        if len(slices) > 1:
+            _run_groups(lambda gs: [run(g) for g in gs], len(slices))
+        else:
+            run(0)
+        return torch.cat(heads).view(P, B, n, -1).transpose(0, 1)
 
     def _head_stacked(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
         return self._mm(self._lns(x, self.s_ln_f, sl), self.s_head, sl)
@@ -399,7 +432,7 @@ class DecodePlan:
         y = self._mm(F.gelu(self._mm(self._lns(x, ln2, sl), fc, sl)), fc2, sl)
         return x + y
 
-    # ----- native kernels: the stacked layout's ops, one C call per layer over the parts ``sl`` ---
+    # ----- native kernels: the stacked layout's ops, one C call per step over the parts ``sl`` ----
     def _layer_call(self, i: int, sl: slice):
         """The fixed arguments of layer i over the parts ``sl`` (built once per plan and slice)."""
         key = (i, sl.start, sl.stop)
@@ -414,13 +447,6 @@ class DecodePlan:
                 self.n_coord[i] if i and self.n_coord is not None else None, nxt, cfg.alpha,
                 cfg.fuse_variant == "paper")
         return a
-
-    def _src_native(self, x: torch.Tensor, layer: int, sl: slice) -> torch.Tensor | None:
-        if self.n_coord is None or layer >= self.cfg.n_layers:
-            return None
-        if self.cfg.fuse_variant == "paper":
-            return x
-        return self.kernels.layernorm(x, *self.n_coord[layer][0], sl.start)
 
     def _head_native(self, x: torch.Tensor, sl: slice) -> torch.Tensor:
         k = self.kernels
@@ -561,24 +587,29 @@ def _stacked_weights(cfg, parts, lin, ln) -> tuple:
 
 
 def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels) -> bool:
-    """Whether the native kernels can run a plan: stacked fp32 / bf16 (on a CPU with AVX512-BF16),
-    float32 weights on the CPU, even widths (bf16 pairs)."""
-    return (kernels is not None and stacked and precision in ("fp32", "bf16")
-            and (precision == "fp32" or kernels.has_bf16) and model.pos_table.device.type == "cpu"
+    """Whether the native kernels can run a plan: stacked fp32 / bf16 (AVX512-BF16) / int8
+    (AVX512-VNNI), float32 weights on the CPU, even widths (bf16 and int8 pairs)."""
+    return (kernels is not None and stacked and kernels.runs(precision) is None
+            and model.pos_table.device.type == "cpu"
             and all(p.dtype == torch.float32 for p in model.parameters()) and model.cfg.d_model % 2 == 0)
 
 
 def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> str:
     """The backend a plan of ``model`` in ``precision`` uses: ``backend`` (default ``$PARCO_SAMPLER_BACKEND``,
     else ``"native"``), or ``"torch"`` where the native kernels cannot run it (no compiler, no AVX-512,
-    int8, per-part layout, not on the CPU; ``parco.native.status()`` says why)."""
+    bf16 without AVX512-BF16, int8 without AVX512-VNNI, per-part layout, not on the CPU;
+    ``parco.native.status()`` says why)."""
     want = backend if backend is not None else (os.environ.get(BACKEND_ENV, "").strip().lower() or "native")
     if want not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {want!r} (argument or ${BACKEND_ENV})")
-    if want == "torch" or precision not in ("fp32", "bf16") or model.pos_table.device.type != "cpu":
+    if want == "torch" or precision not in PRECISIONS or model.pos_table.device.type != "cpu":
         return "torch"   # (no kernel build for a plan they could not run)
     stacked = getattr(_LAYOUT, "stacked", True)
-    return "native" if _native_fits(model, precision, stacked, native.kernels()) else "torch"
+    kernels = native.kernels()
+    why = None if kernels is None else kernels.runs(precision)
+    if why is not None:     # built, but without this precision's instructions: say so once
+        native.warn_once(f"precision {precision}", f"parco: {why}; {precision} sampling uses the torch path")
+    return "native" if _native_fits(model, precision, stacked, kernels) else "torch"
 
 
 def decode_plan(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> DecodePlan:
@@ -741,6 +772,24 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
     return SampleResult(out, lengths, model.part_names, all_logits)
 
 
+_DRAFT = threading.local()
+
+
+@contextmanager
+def draft_stats():
+    """Counts over the draft-decoding calls inside (this thread): ``{"rounds": verify passes over
+    proposals, "proposed": draft tokens proposed, "accepted": proposals equal to the verified token}``;
+    ``accepted / rounds`` is the mean acceptance per round (a batch counts a position as accepted
+    where every row's proposal was)."""
+    stats = {"rounds": 0, "proposed": 0, "accepted": 0}
+    before = getattr(_DRAFT, "stats", None)
+    _DRAFT.stats = stats
+    try:
+        yield stats
+    finally:
+        _DRAFT.stats = before
+
+
 def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: str, draft: str, draft_tokens: int,
                        max_tokens: int, min_tokens: int, return_logits: bool, greedy: bool,
                        backend: str | None = None) -> SampleResult:
@@ -749,7 +798,10 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
     Invariant at the top of a round: token k of every running row is decided, and both caches
     hold exactly the inputs up to token k-1 (positions 0..k). The draft proposes tokens
     k+1..k+g from its own cache; one verify pass feeds [token k, proposals k+1..k+g-1] at
-    positions k+1..k+g and yields the verified logits of tokens k+1..k+g. Tokens are decided
+    positions k+1..k+g and yields the verified logits of tokens k+1..k+g. The first round
+    (k = -1) starts at the condition: the draft proposes tokens 0..g-1, and one verify pass
+    feeds [condition, proposals 0..g-2] at positions 0..g-1 (no pass of its own for the
+    condition, which saves one full read of the verify weights per sample). Tokens are decided
     from the verified logits in order; the round ends after the first token that differs from
     the proposal in any running row (the caches are then valid up to it, as the invariant
     requires; later cache positions are overwritten before they are read)."""
@@ -763,6 +815,7 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
     if draft_tokens < 1:
         raise ValueError(f"draft_tokens must be >= 1, got {draft_tokens}")
     verify, propose = decode_plan(model, precision, backend), decode_plan(model, draft, backend)
+    stats = getattr(_DRAFT, "stats", None)
     B, P, dev, end = cond.shape[0], cfg.n_parts, cond.device, cfg.end_id
     cache_v, cache_d = verify.new_cache(B), propose.new_cache(B)
     lengths = torch.full((B,), max_tokens, dtype=torch.long, device=dev)
@@ -772,10 +825,9 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
     steps = 0
     if max_tokens == 0:
         return SampleResult(out[:, :, :0], lengths, model.part_names, kept)
-    pending = verify.step(None, cond, cache_v, 0)                        # (B, P, 1, K+1): token 0
-    propose.step(None, cond, cache_d, 0)
     proposals: list[torch.Tensor] = []
-    k = -1
+    pending = torch.empty(B, P, 0, cfg.n_outputs, device=dev)
+    k, tok = -1, None                     # tok None: the round starts at the condition (token 0)
     while True:
         for j in range(pending.shape[2]):                               # decide tokens k+1, k+2, ...
             k += 1
@@ -787,6 +839,8 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
                 logits = logits.clone()
                 logits[..., end] = float("-inf")
             tok = logits.argmax(dim=-1)
+            if stats is not None and j < len(proposals) and bool(torch.equal(tok, proposals[j])):
+                stats["accepted"] += 1
             ended = (tok == end).any(dim=1)
             lengths[active[ended]] = k
             live = ~ended
@@ -807,16 +861,25 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
         g = min(draft_tokens, max_tokens - 1 - k)
         proposals, inp = [], tok
         for j in range(g):
-            dl = propose.step(inp[:, :, None], None, cache_d, k + 1 + j)[:, :, 0]
+            dl = propose.step(None if inp is None else inp[:, :, None], cond if inp is None else None, cache_d,
+                              k + 1 + j)[:, :, 0]
             if k + 1 + j < min_tokens:
                 dl[..., end] = float("-inf")
             inp = dl.argmax(dim=-1)
             proposals.append(inp)
             if bool((inp == end).any()):
                 break
-        feed = torch.stack([tok] + proposals[:-1], dim=2)                 # (B, P, g)
-        pending = verify.step(feed, None, cache_v, k + 1)                  # tokens k+1 .. k+g
+        if tok is None:    # the first round: the condition and proposals 0..g-2 in one pass, tokens 0..g-1
+            feed = torch.stack(proposals[:-1], dim=2) if len(proposals) > 1 else None
+            pending = verify.step(feed, cond, cache_v, 0)
+        else:
+            feed = torch.stack([tok] + proposals[:-1], dim=2)             # (B, P, g)
+            pending = verify.step(feed, None, cache_v, k + 1)              # tokens k+1 .. k+g
+        if stats is not None:
+            stats["rounds"] += 1
+            stats["proposed"] += len(proposals)
 
 
-__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "PRECISIONS",
+__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "draft_stats",
+           "PRECISIONS",
            "BACKENDS", "BACKEND_ENV", "OFFICIAL_EMPTY_CODE"]
