@@ -20,7 +20,7 @@ as slow; ``--module-reference`` adds that row too, with its own speed-up column 
 
 Modes (``parco.sampling.sample``), each on every backend of ``--backends`` (``native``: the C
 kernels of ``parco.native``; ``torch``: torch ops): ``KV cache fp32|bf16|int8`` (weights in
-that precision) and ``KV fp32, X draft`` (greedy draft decoding: X proposes up to 8 tokens
+that precision) and ``KV fp32, X draft`` (greedy draft decoding: X proposes up to 16 tokens
 (``--draft-tokens``: other lengths, rows ``k=N``), one fp32 pass verifies them, so the tokens
 are the fp32 ones by construction; ``accepted/round`` is the mean number of draft tokens the
 fp32 pass accepted per round, ``parco.sampling.draft_stats``, with the rounds in brackets). ``--per-part`` adds ``KV fp32|bf16 per-part plan``: the torch plan layout
@@ -130,7 +130,7 @@ def main() -> None:
     ap.add_argument("--per-part", action="store_true",
                     help="also time the per-part plan layout (the one before the stacked plan) in the same run")
     ap.add_argument("--drafts", default="int8,bf16", help="draft precisions for fp32-verified draft decoding ('' = none)")
-    ap.add_argument("--draft-tokens", default="8",
+    ap.add_argument("--draft-tokens", default="16",
                     help="comma-separated draft lengths (tokens proposed per fp32 verify pass) to time")
     ap.add_argument("--backends", default="native,torch", help="sampler backends to time side by side")
     ap.add_argument("--module-reference", action="store_true",
@@ -175,7 +175,7 @@ def main() -> None:
             modes[:0] = [(f"KV {p} per-part plan", {"precision": p, "layout": per_part_layout},
                           f"{weight_mb_per_step(model, p):.0f}") for p in ("fp32", "bf16")]
         lengths = [int(k) for k in args.draft_tokens.split(",") if k]
-        modes += [(f"KV fp32, {d} draft" + (f" k={k}" if lengths != [8] else ""), {"draft": d, "draft_tokens": k},
+        modes += [(f"KV fp32, {d} draft" + (f" k={k}" if lengths != [16] else ""), {"draft": d, "draft_tokens": k},
                    f"{weight_mb_per_step(model, d):.0f}+fp32/pass")
                   for d in args.drafts.split(",") if d and B == 1 for k in lengths]   # a B = 1 mode (parco.sampling)
         seen = set()

@@ -681,7 +681,7 @@ def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, tem
 def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, top_k: int | None = None,
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
-           draft: str | None = None, draft_tokens: int = 8, stop: str = "any",
+           draft: str | None = None, draft_tokens: int = 16, stop: str = "any",
            backend: str | None = None, guidance: float = 1.0) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
