@@ -203,7 +203,7 @@ def main() -> None:
     for name, ran, B, t, c, t_ref, c_ref, same, rss, mb, acc in rows:
         print(f"{name:<30}{ran:>8}{B:>4}{t:>10.3f}{t / B:>10.4f}{t_ref / t:>9.2f}x{c / B:>11.4f}{c_ref / c:>10.2f}x"
               f"{B * n * cfg.n_parts / t:>10.0f}{str(same):>13}{rss:>13.0f}{mb:>17}{acc:>16}")
-    print(f"\ntimes: {args.stat} of {args.repeats} runs (B = 1); "
+    print(f"\ntimes: {args.stat} of {args.repeats} runs (the references at B > 1: one run, no warm-up); "
           f"speed-ups divide the time of 'full recompute fp32 (stacked)' (torch, same run, same B); "
           f"peak RSS is the process maximum so far (it holds the fp32 weights and every plan's copies: "
           f"torch stacked fp32 / bf16, torch per-part int8, native packed fp32 / bf16 / int8, each ~4 / 2 / 1 bytes "
