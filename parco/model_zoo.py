@@ -181,15 +181,15 @@ class TextToMotion:
     def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, greedy: bool = False,
                       cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP,
                       guidance: float | None = None) -> Generation:
+        """One sample of ``text`` (or of the condition vector ``cond``, the text then only labels it) with
+        tokens, seed and a timing split. Options as for ``parco.sampling.sample``; ``guidance=None`` is the
+        checkpoint's recommended scale (``guidance``)."""
         import torch
-
-        from parco.sampling import sample
 
         text, warning = clean_prompt(text) if cond is None else (str(text or ""), None)
         if warning:
             warnings.warn(warning, stacklevel=2)
-        n_tok = length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens)
-        scale = self.guidance(guidance)
+        n_tok, scale = self._length_and_scale(length_s, guidance)
         timings = {}
         t0 = time.perf_counter()
         if cond is None:
@@ -200,22 +200,15 @@ class TextToMotion:
                 raise PromptError(f"text feature has {cond.shape[1]} values; this checkpoint expects {self.cond_dim}")
         timings["encode_text_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        gen = None
-        if not greedy:
-            seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
-            gen = torch.Generator().manual_seed(seed)
-        max_tok = n_tok if n_tok is not None else self.transformer.cfg.max_tokens
-        with torch.no_grad():
-            res = sample(self.transformer, cond, greedy=greedy, generator=gen, top_k=top_k,
-                         temperature=temperature, max_tokens=max_tok, min_tokens=n_tok or 0, stop=stop,
-                         guidance=scale)
+        res, seed = self._sample(cond, n_tok, scale, None if greedy else seed, greedy=greedy, top_k=top_k,
+                                 temperature=temperature, stop=stop)
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
-        motion = self._decode(ids, text, seed if not greedy else None)
+        motion = self._decode(ids, text, seed)
         timings["decode_s"] = time.perf_counter() - t0
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
-        return Generation(motion, tokens, seed if not greedy else None, timings)
+        return Generation(motion, tokens, seed, timings)
 
     def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
                        top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP,
@@ -223,28 +216,41 @@ class TextToMotion:
         """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
         reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream).
         ``top_k``, ``temperature``, ``stop``, ``guidance``: as for ``generate_full``."""
-        import torch
-
-        from parco.sampling import sample
-
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise PromptError(f"number of samples must be an integer >= 1, got {n!r}")
         text, warning = clean_prompt(text)
         if warning:
             warnings.warn(warning, stacklevel=2)
-        n_tok = length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens)
-        scale = self.guidance(guidance)
-        seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
-        cond = self.condition(text).repeat(n, 1)
-        with torch.no_grad():
-            res = sample(self.transformer, cond, greedy=False, generator=torch.Generator().manual_seed(seed),
-                         max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
-                         min_tokens=n_tok or 0, top_k=top_k, temperature=temperature, stop=stop, guidance=scale)
+        n_tok, scale = self._length_and_scale(length_s, guidance)
+        res, seed = self._sample(self.condition(text).repeat(n, 1), n_tok, scale, seed, greedy=False, top_k=top_k,
+                                 temperature=temperature, stop=stop)
         out = []
         for b in range(n):
             m = self._decode(res.decode_ids(b), text, seed)
             out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
         return out
+
+    def _length_and_scale(self, length_s: float | None, guidance: float | None) -> tuple[int | None, float]:
+        """Requested length in tokens (None: the model decides) and the guidance scale; checked before any work."""
+        return length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens), \
+            self.guidance(guidance)
+
+    def _sample(self, cond, n_tok: int | None, scale: float, seed: int | None, *, greedy: bool, **options):
+        """``parco.sampling.sample`` of ``cond`` at the requested length; categorical draws from ``seed`` (a fresh
+        one when None, returned). Returns (result, seed or None when greedy)."""
+        import torch
+
+        from parco.sampling import sample
+
+        gen = None
+        if not greedy:
+            seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
+            gen = torch.Generator().manual_seed(seed)
+        with torch.no_grad():
+            res = sample(self.transformer, cond, greedy=greedy, generator=gen, guidance=scale,
+                         max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
+                         min_tokens=n_tok or 0, **options)
+        return res, (None if greedy else seed)
 
     def _decode(self, ids, text: str, seed):
         import torch
