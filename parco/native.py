@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from parco import cbuild
+from parco.errors import ParcoError
 
 NATIVE_ENV = "PARCO_NATIVE"              # "0" (or off/no/false): never build, use the torch path
 NATIVE_CACHE_ENV = "PARCO_NATIVE_CACHE"  # cache folder (default $XDG_CACHE_HOME/parco_bridge/native)
@@ -75,7 +76,8 @@ def _flags() -> tuple[str, ...]:
     without = [f.strip().lower() for f in os.environ.get(NATIVE_WITHOUT_ENV, "").split(",") if f.strip()]
     bad = [f for f in without if f not in FEATURES]
     if bad:
-        raise ValueError(f"${NATIVE_WITHOUT_ENV} names {bad}; expected a comma-separated subset of {sorted(FEATURES)}")
+        raise ParcoError(f"${NATIVE_WITHOUT_ENV} names {bad}; expected a comma-separated subset of {sorted(FEATURES)} "
+                         "(or unset it)")
     return CFLAGS + tuple(FEATURES[f] for f in sorted(set(without)))
 
 

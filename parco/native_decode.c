@@ -495,8 +495,10 @@ int parco_layer(const layer_t *a) {
  * Every slice's thread calls parco_layers with its own layer_t per layer (outputs in buffers
  * shared by the slices); after each layer but the last the threads meet at a spinning barrier,
  * since layer i+1's coordination input is every slice's output of layer i. One hand-off per step
- * instead of one per layer (a sleeping thread's wake-up per layer cost more than the spin). A
- * slice that fails keeps meeting the barrier (no thread hangs) and every slice returns -1. */
+ * instead of one per layer (a sleeping thread's wake-up per layer cost more than the spin). Once
+ * `failed` is set (a slice's layer failed here, or its caller failed before reaching this call) no
+ * thread waits at the barrier any more and the remaining layers are skipped, so no thread hangs; a
+ * slice returns -1 when it saw the failure (the caller raises from the failing slice). */
 typedef struct {
     int count, gen, n, failed;   /* zeroed by the caller; n: threads that meet */
 } parco_barrier;
@@ -508,7 +510,8 @@ static void barrier_wait(parco_barrier *b) {
         __atomic_store_n(&b->gen, g + 1, __ATOMIC_RELEASE);
         return;
     }
-    for (long spins = 0; __atomic_load_n(&b->gen, __ATOMIC_ACQUIRE) == g; spins++) {
+    for (long spins = 0; __atomic_load_n(&b->gen, __ATOMIC_ACQUIRE) == g
+                         && !__atomic_load_n(&b->failed, __ATOMIC_ACQUIRE); spins++) {
         _mm_pause();
         if (spins > 1000) sched_yield();   /* ~0.1 ms: the other thread may have lost its core, let it run */
     }

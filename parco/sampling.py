@@ -59,7 +59,8 @@ proposes up to ``draft_tokens`` tokens from its own KV cache, then one ``precisi
 over all of them (n positions at once, so the fp32 weights are read once per round instead
 of once per token) verifies them; tokens are accepted up to the first one that differs
 from the verified argmax, which replaces it. The result is the plain greedy result of
-``precision`` (logits equal up to float32 rounding). With B > 1 a round advances by the
+``precision`` (fp32: logits equal up to float32 rounding; a bf16 verify's many-row passes run
+torch's bf16 ops, see Backends, so a bf16 verify matches plain bf16 only up to that rounding). With B > 1 a round advances by the
 smallest acceptance among the rows, so it pays off at B = 1. The cheapest draft is the
 native int8 plan (a quarter of fp32's weight bytes per step); the trained embedded model
 accepts about as many of its proposals per round as random weights do (docs/results.md).
@@ -86,7 +87,9 @@ batched op per slice), each running its ops with one intra-op thread
 (the ops and the native kernels' ctypes calls release the GIL); same ops, same results.
 ``torch.get_num_threads()`` is restored
 afterwards. Not with dropout on (the masks would be drawn in thread order), and not for
-int8 steps of fewer than 8 rows (one thread is faster there).
+torch int8 steps of fewer than 8 rows (one thread is faster there). A native step's slices meet
+at a spinning barrier between layers, so one multi-slice native step runs at a time (a lock), and
+a slice that fails releases the others.
 """
 from __future__ import annotations
 
@@ -388,16 +391,22 @@ class DecodePlan:
                          streams[1:L] if self.n_coord is not None else [None] * (L - 1))
         barrier = native.Barrier(n=len(slices))
         heads: list = [None] * len(slices)
+        calls = [[(self._layer_call(i, sl), streams[i][sl], srcs[i], cache[i], streams[i + 1][sl],
+                   srcs[i + 1][sl] if code and i + 1 < L else None) for i in range(L)] for sl in slices]
 
         def run(g):
-            sl = slices[g]
-            calls = [(self._layer_call(i, sl), streams[i][sl], srcs[i], cache[i], streams[i + 1][sl],
-                      srcs[i + 1][sl] if code and i + 1 < L else None) for i in range(L)]
-            self.kernels.layers(calls, B, n, pos, barrier)
-            heads[g] = self._head_native(streams[L][sl], sl)
+            try:
+                self.kernels.layers(calls[g], B, n, pos, barrier)
+            except BaseException:
+                barrier.failed = 1   # the other slices stop waiting for this one at the barrier
+                raise
+            heads[g] = self._head_native(streams[L][slices[g]], slices[g])
 
         if len(slices) > 1:
-            _run_groups(lambda gs: [run(g) for g in gs], len(slices))
+            # the slices meet at a spinning barrier, so all of one step must run at once: one multi-slice
+            # step at a time (concurrent samplers would otherwise fill the shared pool with half steps)
+            with _NATIVE_STEP_LOCK:
+                _run_groups(lambda gs: [run(g) for g in gs], len(slices))
         else:
             run(0)
         return torch.cat(heads).view(P, B, n, -1).transpose(0, 1)
@@ -495,6 +504,7 @@ class DecodePlan:
 _LOCAL = threading.local()
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
+_NATIVE_STEP_LOCK = threading.Lock()
 
 
 def _run_groups(run, n_parts: int, split: bool = True) -> None:
@@ -590,8 +600,16 @@ def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels
     """Whether the native kernels can run a plan: stacked fp32 / bf16 (AVX512-BF16) / int8
     (AVX512-VNNI), float32 weights on the CPU, even widths (bf16 and int8 pairs)."""
     return (kernels is not None and stacked and kernels.runs(precision) is None
+            and (precision != "int8" or _widest_packed_input(model) <= native.I8_MAX_K)
             and model.pos_table.device.type == "cpu"
             and all(p.dtype == torch.float32 for p in model.parameters()) and model.cfg.d_model % 2 == 0)
+
+
+def _widest_packed_input(model: ParCoTransformer) -> int:
+    """The widest input of the matmuls a native plan packs (block and FuseMLP weights; the condition
+    projection and the heads stay float32)."""
+    return max(m.in_features for name, m in model.named_modules()
+               if isinstance(m, torch.nn.Linear) and not name.endswith(("cond_emb", "head")))
 
 
 def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: str | None = None) -> str:
@@ -609,6 +627,9 @@ def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: s
     why = None if kernels is None else kernels.runs(precision)
     if why is not None:     # built, but without this precision's instructions: say so once
         native.warn_once(f"precision {precision}", f"parco: {why}; {precision} sampling uses the torch path")
+    elif precision == "int8" and kernels is not None and _widest_packed_input(model) > native.I8_MAX_K:
+        native.warn_once("int8 width", f"parco: native int8 sums hold inputs up to {native.I8_MAX_K} wide, this "
+                                       f"model has {_widest_packed_input(model)}; int8 sampling uses the torch path")
     return "native" if _native_fits(model, precision, stacked, kernels) else "torch"
 
 

@@ -92,3 +92,23 @@ def test_native_int8_draft_keeps_the_greedy_tokens_of_the_trained_model():
             assert st["accepted"] <= st["proposed"]
     finally:
         torch.set_num_threads(n)
+
+
+def test_int8_wider_than_the_native_sums_hold_runs_on_torch(model, caplog):
+    """A matmul input over ``native.I8_MAX_K`` (here the MLP's, ff_mult * d_model = 4 160) would overflow the
+    native int32 sums: that model's int8 plans and drafts run on torch (one warning), with fp32-exact drafts."""
+    need_native_int8(model)
+    torch.manual_seed(1)
+    wide = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=COND, ff_mult=130)).eval()
+    assert 32 * 130 > native.I8_MAX_K
+    with caplog.at_level("WARNING"):
+        assert resolve_backend(wide, "int8") == "torch"
+        assert resolve_backend(wide, "int8") == "torch"
+    said = [r.getMessage() for r in caplog.records if "int8 sampling uses the torch path" in r.getMessage()]
+    assert len(said) <= 1 and all("4096" in m for m in said)          # once per process (an earlier test may have)
+    assert resolve_backend(wide, "fp32") == "native"                 # fp32 sums have no such limit
+    cond = torch.randn(2, COND, generator=torch.Generator().manual_seed(2))
+    ref = sample(wide, cond, max_tokens=6, min_tokens=6)
+    got = sample(wide, cond, max_tokens=6, min_tokens=6, draft="int8")
+    assert torch.equal(got.tokens, ref.tokens)
+    assert sample(wide, cond, max_tokens=6, min_tokens=6, precision="int8").tokens.shape == ref.tokens.shape

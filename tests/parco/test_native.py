@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from parco import native
 from parco.config import TransformerConfig
+from parco.errors import ParcoError
 from parco.sampling import BACKEND_ENV, decode_plan, resolve_backend, sample
 from parco.transformer import ParCoTransformer
 
@@ -204,5 +205,5 @@ def test_a_build_without_an_instruction_set_runs_that_precision_on_torch(fresh_s
 
 def test_an_unknown_instruction_set_to_leave_out_is_an_error(fresh_state, monkeypatch):
     monkeypatch.setenv(native.NATIVE_WITHOUT_ENV, "avx9")
-    with pytest.raises(ValueError, match="PARCO_NATIVE_WITHOUT"):
+    with pytest.raises(ParcoError, match="PARCO_NATIVE_WITHOUT"):
         native.kernels()
