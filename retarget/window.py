@@ -229,9 +229,10 @@ def balance_pass(rob: LoadedRobot, tg: Targets, fps: float, res: dict[str, Any],
                 centre, w_centre = support_centre_path(centre, single), STEP_CENTRE_WEIGHT
             c_star, slack = com_qp(c_ref, A, b, zc, fps, acc_weight=QP_ACC_WEIGHT, A_com=Ac, b_com=bc,
                                    c_target=centre, target_weight=w_centre)
-        if it == 0 and np.abs(c_star - c_ref).max() < 1e-3 and not stepping:
-            out = _copy(res)                 # already balanced: keep the per-frame solution
-            break
+        if it == 0 and np.abs(c_star - c_ref).max() < 1e-3 and not stepping and \
+                (keep_going or not (res["status"] == STATUS_FAILED).any()):
+            out = _copy(res)                 # already balanced: keep the per-frame solution (without keep_going
+            break                            # only when it has no failed frame: the re-solve below raises there)
         targets = np.concatenate([c_star, np.full((T, 1), COM_WEIGHT)], axis=1)
         tg_solve = gait.shift_body(tg, c_star - c_ref) if SHIFT_BODY and stepping else tg
         if gait.BEND_KNEES and stepping:

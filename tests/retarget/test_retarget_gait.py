@@ -381,6 +381,7 @@ def test_balance_warm_start_flags_frames_and_the_re_solve_still_raises(monkeypat
     import retarget.api as api
     from retarget.solver import IKFailed
     from retarget.synthetic import synthetic_clip
+    from retarget.trajectory import STATUS_FAILED
 
     real = api.solve_frames
     calls = []
@@ -401,3 +402,19 @@ def test_balance_warm_start_flags_frames_and_the_re_solve_still_raises(monkeypat
     monkeypatch.setattr(api, "solve_frames", failing)
     with pytest.raises(IKFailed, match="unreachable"):
         retarget_motion(synthetic_clip("walk", 2.0, seed=3), default_robot(), balance=True, quality=False)
+
+    # a standing clip slowed on request is balanced without re-planning: a frame the warm start flagged must
+    # still be re-solved (and raise) when the caller did not ask for keep_going
+    def flagging(*a, keep_going, **k):
+        if not keep_going:
+            raise IKFailed(3, "unreachable", {"residual_m": 0.2, "max_residual_m": 0.1})
+        out = real(*a, keep_going=keep_going, **k)
+        out["status"][3] = STATUS_FAILED
+        return out
+
+    monkeypatch.setattr(api, "solve_frames", flagging)
+    stand = synthetic_clip("stand", 2.0, seed=3)
+    with pytest.raises(IKFailed, match="unreachable"):
+        retarget_motion(stand, default_robot(), balance=True, quality=False, retime=1.5)
+    traj, _ = retarget_motion(stand, default_robot(), balance=True, quality=False, retime=1.5, keep_going=True)
+    assert (traj.status == STATUS_FAILED).any()
