@@ -336,7 +336,8 @@ class Kernels:
             a.x, a.src, a.kv, a.out = x.data_ptr(), None if src is None else src.data_ptr(), kv.data_ptr(), out.data_ptr()
             a.src_next = None if nxt is None else nxt.data_ptr()
         if self.lib.parco_layers(arr, len(calls), ctypes.byref(barrier)):
-            raise MemoryError("native decode layers: no memory for a scratch buffer")
+            raise RuntimeError("native decode layers failed (no memory for a scratch buffer, or a matmul the kernels "
+                               "refuse); set PARCO_SAMPLER_BACKEND=torch to sample without them")
 
     def attend(self, qkv: torch.Tensor, kv: torch.Tensor, p0: int, B: int, n: int, pos: int) -> torch.Tensor:
         """``qkv (Ps, B*n, 3d)`` at positions ``pos..pos+n-1``; ``kv (2, P, B, H, T, hd)`` (written)."""
