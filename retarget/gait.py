@@ -407,30 +407,34 @@ def zmp_reference(feet: np.ndarray, soles: np.ndarray, contact: np.ndarray, fps:
 
 
 def open_double_support(contact: np.ndarray, fps: float, ds_s: float | None = None) -> np.ndarray:
-    """(T, 2) contact of the dynamic gait: where one foot's single support runs straight into the
-    other's (no frame with both feet down), the landing foot lands ``ds_s / 2`` earlier and the
-    other lifts ``ds_s / 2`` later, so the ZMP has a double support to move across instead of
-    jumping from sole to sole in one frame (the landing servos lag ~50 ms).  Runs keep at least
-    two frames of single support."""
-    from retarget.retime import DYN_DS_MIN_S
+    """(T, 2) contact of the dynamic gait: where one foot's single support runs into the other's
+    with a double support shorter than ``ds_s`` (none, or the one-frame double support that
+    ``ground_flight`` makes of a one-frame flight on the resampled clip), the landing foot lands
+    earlier and the other lifts later until it lasts ``ds_s``, so the ZMP has a double support to
+    move across instead of jumping from sole to sole in one frame (the landing servos lag
+    ~50 ms).  Runs keep at least two frames of single support."""
+    from retarget.retime import DYN_DS_MIN_S, _runs
 
     h = max(1, int(round((DYN_DS_MIN_S if ds_s is None else ds_s) * fps / 2)))
     out = contact.copy()
-    code = contact[:, 0].astype(int) + 2 * contact[:, 1].astype(int)
-    T = len(code)
-    for e in range(1, T):
-        if code[e - 1] in (1, 2) and code[e] in (1, 2) and code[e] != code[e - 1]:
-            old, new = (0, 1) if code[e - 1] == 1 else (1, 0)
-            a = e - 1
-            while a > 0 and code[a - 1] == code[e - 1]:
-                a -= 1
-            b = e
-            while b < T and code[b] == code[e]:
-                b += 1
-            k0 = max(0, min(h, e - a - 2))       # landing earlier, keeping 2 single-support frames
-            k1 = max(0, min(h, b - e - 2))       # lifting later
-            out[e - k0:e, new] = True
-            out[e:e + k1, old] = True
+    runs = _runs(contact[:, 0].astype(int) + 2 * contact[:, 1].astype(int))     # (start, end, code)
+    for i in range(1, len(runs)):
+        prev = runs[i - 1]
+        if runs[i][2] == 3 and i + 1 < len(runs):
+            d0, d1, nxt = runs[i][0], runs[i][1], runs[i + 1]
+        elif runs[i][2] != 3:
+            d0 = d1 = runs[i][0]
+            nxt = runs[i]
+        else:
+            continue
+        if {prev[2], nxt[2]} != {1, 2}:
+            continue
+        old, new = (0, 1) if prev[2] == 1 else (1, 0)
+        n = d1 - d0
+        k0 = max(0, min(h - n // 2, d0 - prev[0] - 2))       # landing earlier, keeping 2 single-support frames
+        k1 = max(0, min(h - (n - n // 2), nxt[1] - d1 - 2))  # lifting later
+        out[d0 - k0:d0, new] = True
+        out[d1:d1 + k1, old] = True
     return out
 
 

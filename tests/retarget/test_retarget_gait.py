@@ -169,6 +169,18 @@ def test_open_double_support_inserts_both_feet_down_between_two_single_supports(
     assert (out | ~c).all()                                             # only adds contact
 
 
+def test_open_double_support_widens_a_one_frame_double_support():
+    """The one-frame double support that ``ground_flight`` makes of a one-frame flight on the
+    resampled clip is widened to ``ds_s`` like a direct switch; a double support between two
+    stances of the same foot (a tap) is left as it is."""
+    c = _contact("1" * 8 + "3" + "2" * 8)
+    code = (lambda o: o[:, 0] + 2 * o[:, 1])(gait.open_double_support(c, FPS, ds_s=0.2))
+    assert np.array_equal(np.flatnonzero(code == 3), [6, 7, 8, 9])    # 4 frames = 0.2 s at 20 fps
+    assert (code[:6] == 1).all() and (code[10:] == 2).all()
+    tap = _contact("1" * 8 + "3" + "1" * 8)
+    assert np.array_equal(gait.open_double_support(tap, FPS, ds_s=0.2), tap)
+
+
 def test_dynamic_feed_forward_adds_the_damping_of_a_moving_joint(rob):
     """``sag_offsets(fps=...)``: on a pose held still it is the static sag; moving one joint at
     constant speed adds ``damping * speed / kp`` to its target (the servo model lags by that)."""
