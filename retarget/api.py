@@ -218,7 +218,7 @@ def retarget_motion(motion: HumanMotion | np.ndarray, robot=None, *, balance: bo
         hops and taps (one foot: ``hop_support``, ``tap_support``)."""
         tg = scale_motion(joints, fps_, rob.cfg, rob.rest)
         ground = ground_flight(tg.contact, fps_) if balance else np.zeros(len(joints), bool)
-        low = hop = np.zeros((len(joints), 2), bool)
+        low, hop = np.zeros((len(joints), 2), bool), np.zeros((len(joints), 2), bool)
         if balance:
             from parco.cleanup import foot_measures
             from retarget.retime import hop_support, low_foot_support, tap_support

@@ -458,10 +458,10 @@ def settle_end(joints: np.ndarray, contact: np.ndarray, fps: float, land_s: floa
     end).  With the foot down the balance pass plans a last step onto it and the ZMP reference
     ramps to the middle of the feet (``zmp_reference``: the last weight shift)."""
     from parco.skeleton import SMPL22
+    from retarget.retime import steps_on_each_foot
 
     c = np.asarray(contact, bool)
-    steps = (c[:, 0] & ~c[:, 1]).any() and (c[:, 1] & ~c[:, 0]).any()      # single support on each foot: a walk
-    if len(joints) < 2 or c[-1].sum() != 1 or not steps:
+    if len(joints) < 2 or c[-1].sum() != 1 or not steps_on_each_foot(c):
         return joints, 0
     land = max(1, int(round((SETTLE_LAND_S if land_s is None else land_s) * fps)))
     hold = max(1, int(round((SETTLE_HOLD_S if hold_s is None else hold_s) * fps)))

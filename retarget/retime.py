@@ -85,7 +85,7 @@ def hop_support(contact: np.ndarray, height: np.ndarray, fps: float, min_s: floa
     min_s = FLIGHT_GROUND_S if min_s is None else min_s
     max_s = HOP_MAX_S if max_s is None else max_s
     out = np.zeros(contact.shape, bool)
-    if not ((contact[:, 0] & ~contact[:, 1]).any() and (contact[:, 1] & ~contact[:, 0]).any()):
+    if not steps_on_each_foot(contact):
         return out
     flight = ~contact.any(axis=1)
     for a, e, k in _runs(flight.astype(int)):
@@ -93,6 +93,12 @@ def hop_support(contact: np.ndarray, height: np.ndarray, fps: float, min_s: floa
         if k == 1 and min_s + 1e-9 < n <= max_s + 1e-9:
             out[a:e, int(np.argmin(height[a:e].mean(axis=0)))] = True
     return out
+
+
+def steps_on_each_foot(contact: np.ndarray) -> bool:
+    """Whether a ``contact`` (T, 2) clip has single support on each foot somewhere (a walk, not a jump or a
+    one-leg stand)."""
+    return bool((contact[:, 0] & ~contact[:, 1]).any() and (contact[:, 1] & ~contact[:, 0]).any())
 
 
 TAP_SWING_MAX_S = 0.25  # balance mode: a swing this short (human pace) [s] ...
