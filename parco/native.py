@@ -42,7 +42,7 @@ FEATURES = {"bf16": "-mno-avx512bf16", "vnni": "-mno-avx512vnni"}   # (bf16 kern
 CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-Wl,--no-undefined")
 LIBS = ("-lmvec", "-lm")                 # glibc's vector erff / expf (GELU, softmax)
 SOURCE = Path(__file__).with_name("native_decode.c")
-ABI = 7                                  # parco_abi() of a source this module can drive
+ABI = 8                                  # parco_abi() of a source this module can drive
 NB = 64                                  # column block of the packed weights (as in the C file)
 
 _log = logging.getLogger(__name__)
@@ -111,6 +111,8 @@ def _build() -> tuple["Kernels | None", str]:
         return None, f"load failed ({exc})"
     if kernels.abi != ABI:
         return None, f"library ABI {kernels.abi} != {ABI}"
+    if kernels.i8_limits != (I8_MAX_K, I16_RANGE):
+        return None, f"library int8 limits {kernels.i8_limits} != {(I8_MAX_K, I16_RANGE)}"
     isa = ", ".join([("bf16" if kernels.has_bf16 else "no AVX512-BF16"), ("int8" if kernels.has_vnni else "no AVX512-VNNI")])
     return kernels, f"{how} ({lib.name}, {isa})"
 
@@ -162,7 +164,9 @@ class Packed:
         return self.w.shape[1]
 
 
-I8_MAX_K = 4096                          # widest int8 input the int32 sums hold (as in the C file)
+# int8 kernels: the widest input the int32 sums hold and the int16 activation range; the C file owns them
+# (``parco_i8_limits``), and a library whose values differ is not loaded
+I8_MAX_K, I16_RANGE = 4096, 4095
 
 
 def quantize_int8(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -267,12 +271,16 @@ class Kernels:
             ("parco_attend", [_I, _I, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P], None),
             ("parco_layer", [ctypes.POINTER(LayerArgs)], _I),
             ("parco_layers", [ctypes.POINTER(LayerArgs), _I, ctypes.POINTER(Barrier)], _I),
+            ("parco_i8_limits", [ctypes.POINTER(_I), ctypes.POINTER(_I)], _I),
         ]:
             fn = getattr(lib, name)
             fn.argtypes, fn.restype = args, res
         self.abi = lib.parco_abi()
         self.has_bf16 = bool(lib.parco_has_bf16())
         self.has_vnni = bool(lib.parco_has_vnni())
+        k, r = _I(), _I()
+        lib.parco_i8_limits(ctypes.byref(k), ctypes.byref(r))
+        self.i8_limits = (k.value, r.value)
 
     def runs(self, precision: str) -> str | None:
         """None where these kernels run weights of ``precision`` ("fp32", "bf16", "int8"), else why not."""

@@ -35,7 +35,7 @@
 __m512 _ZGVeN16v_erff(__m512);   /* glibc libmvec: erff on 16 lanes */
 __m512 _ZGVeN16v_expf(__m512);   /* glibc libmvec: expf on 16 lanes */
 
-int parco_abi(void) { return 7; }
+int parco_abi(void) { return 8; }
 
 int parco_has_bf16(void) {
 #ifdef __AVX512BF16__
@@ -241,6 +241,7 @@ int parco_gemm_bf16(int Ps, int M, int K, int N, const float *x, const uint16_t 
 /* I16_RANGE * 127 * K < 2^31 for K <= I8_MAX_K (parco.native.pack refuses wider inputs) */
 #define I16_RANGE 4095
 #define I8_MAX_K 4096
+int parco_i8_limits(int *max_k, int *i16_range) { *max_k = I8_MAX_K; *i16_range = I16_RANGE; return 0; }
 #ifdef __AVX512VNNI__
 static inline __attribute__((always_inline)) void tile_i8(int MR, int S, int K, const uint32_t *xp, long ldx,
         const int8_t *w, float *y, long ldy, int c0, int N, const epilogue *ep) {

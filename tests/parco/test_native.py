@@ -50,7 +50,7 @@ def test_gemm_with_its_epilogue_equals_torch(kernels, dtype, M, K, N):
     elif dtype == torch.int8:       # int8 weights per column, int16 activations per row, exact int32 sums
         q, scale = native.quantize_int8(w)
         ws = (q.float() * scale[:, None])[p0:p0 + Ps]
-        step = xs.abs().amax(-1, keepdim=True) / 4095
+        step = xs.abs().amax(-1, keepdim=True) / native.I16_RANGE
         xs = torch.round(xs * (1.0 / step)) * step
     lin_out = torch.baddbmm(b[p0:p0 + Ps, None], xs, ws)
     plain = kernels.gemm(x[p0:p0 + Ps].contiguous(), lin, p0)
