@@ -205,7 +205,7 @@ class TextToMotion:
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
-        motion = self._decode(ids, text, seed)
+        motion = self._decode(ids, text, seed, scale)
         timings["decode_s"] = time.perf_counter() - t0
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
         return Generation(motion, tokens, seed, timings)
@@ -226,7 +226,7 @@ class TextToMotion:
                                  temperature=temperature, stop=stop)
         out = []
         for b in range(n):
-            m = self._decode(res.decode_ids(b), text, seed)
+            m = self._decode(res.decode_ids(b), text, seed, scale)
             out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
         return out
 
@@ -252,7 +252,7 @@ class TextToMotion:
                          min_tokens=n_tok or 0, **options)
         return res, (None if greedy else seed)
 
-    def _decode(self, ids, text: str, seed):
+    def _decode(self, ids, text: str, seed, guidance: float = 1.0):
         import torch
 
         from parco.features import decode
@@ -265,7 +265,8 @@ class TextToMotion:
         feats = merged * self.ckpt.std + self.ckpt.mean  # (T, D) de-normalised
         joints = decode(feats, self.dataset)
         skeleton = "smpl22" if self.dataset == "humanml3d" else "mmm21"
-        source = f"parco generate ({self.name or 'checkpoint'}, " + (f"seed {seed})" if seed is not None else "greedy)")
+        source = (f"parco generate ({self.name or 'checkpoint'}, " + (f"seed {seed}" if seed is not None else "greedy")
+                  + (f", guidance {guidance:g})" if guidance != 1.0 else ")"))
         return HumanMotion(joints=joints, fps=self.fps, skeleton=skeleton, text=text, features=feats, source=source)
 
 

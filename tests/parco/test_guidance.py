@@ -64,3 +64,16 @@ def test_scale_other_than_one_needs_a_model_trained_with_null_conditions():
     assert guidance_scale({}, 1.0, "x") == 1.0
     with pytest.raises(PromptError, match="--cond-drop"):
         guidance_scale({"cond_drop": 0.0}, 2.0, "ckpt")
+
+
+def test_the_embedded_model_samples_at_its_recommended_scale_and_says_so():
+    from parco.model_zoo import load_default
+
+    m = load_default()
+    assert m.guidance() == m.ckpt.extra["guidance"] != 1.0 and m.ckpt.extra["cond_drop"] > 0
+    default = m.generate_full("a person waves with the right hand", seed=1, length_s=2.0)
+    same = m.generate_full("a person waves with the right hand", seed=1, length_s=2.0, guidance=m.guidance())
+    off = m.generate_full("a person waves with the right hand", seed=1, length_s=2.0, guidance=1.0)
+    assert all((default.tokens[p] == same.tokens[p]).all() for p in default.tokens)
+    assert f"guidance {m.guidance():g}" in default.motion.source and "guidance" not in off.motion.source
+    assert any((default.tokens[p] != off.tokens[p]).any() for p in default.tokens)
