@@ -80,11 +80,11 @@ def _load_feature(path: str):
 def _best_candidate(model, text: str, args):
     """``args.candidates`` samples in one batch; the best text match of the shipped corpus evaluator wins,
     clips shorter than ``parco.pipeline.MIN_CANDIDATE_S`` last.  A ``Generation`` with ``candidate``/``match``."""
-    from parco.model_zoo import Generation
+    from parco.model_zoo import Generation, fresh_seed
     from parco.pipeline import MIN_CANDIDATE_S, candidate_match, pick_candidate
 
     t0 = time.perf_counter()
-    seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little") % (2 ** 31)
+    seed = args.seed if args.seed is not None else fresh_seed()
     pool = model.generate_batch(text, args.candidates, seed=seed, length_s=args.length, top_k=args.top_k,
                                 temperature=args.temperature, stop=args.stop, guidance=args.guidance)
     t1 = time.perf_counter()
@@ -148,8 +148,8 @@ def main(args: argparse.Namespace) -> int:
         save_npz(args.save_tokens, TOKENS_SCHEMA, arrays | {"parts": np.array(list(gen.tokens)),
                                                            "length": len(next(iter(gen.tokens.values())))})
     m = gen.motion
-    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (
-        f", guidance {model.guidance(args.guidance):g}" if model.guidance(args.guidance) != 1.0 else "")
+    scale = model.guidance(args.guidance)
+    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (f", guidance {scale:g}" if scale != 1.0 else "")
     pick = (f", candidate {gen.candidate} of {args.candidates}, text match "
             + " / ".join(f"{x:.3f}" for x in gen.match)) if gen.candidate is not None else ""
     print(f"wrote {args.out}: {m.n_frames} frames, {m.duration_s:.1f} s at {m.fps:g} fps ({seed}{pick})")

@@ -126,6 +126,11 @@ def guidance_scale(extra: dict, guidance: float | None, name: str) -> float:
     return float(guidance)
 
 
+def fresh_seed() -> int:
+    """A random sampling seed in [0, 2^31) for a call that was given none (it is reported, so it can be reused)."""
+    return int(np.random.SeedSequence().entropy % (2 ** 31))
+
+
 @dataclass
 class Generation:
     """Everything one ``generate`` call produced (``TextToMotion.generate_full``)."""
@@ -244,7 +249,7 @@ class TextToMotion:
 
         gen = None
         if not greedy:
-            seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy % (2 ** 31))
+            seed = int(seed) if seed is not None else fresh_seed()
             gen = torch.Generator().manual_seed(seed)
         with torch.no_grad():
             res = sample(self.transformer, cond, greedy=greedy, generator=gen, guidance=scale,

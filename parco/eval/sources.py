@@ -95,17 +95,23 @@ class CheckpointGenerator(_BundleMixin):
 
     @torch.no_grad()
     def generate(self, texts: Sequence[str], rng: np.random.Generator) -> list[np.ndarray]:
-        from parco.sampling import sample
-
         out: list[np.ndarray] = []
         for s in range(0, len(texts), self.batch):
             chunk = list(texts[s:s + self.batch])
-            cond = torch.as_tensor(self.encoder.encode(chunk), dtype=torch.float32)
-            gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
-            res = sample(self.trans, cond, greedy=self.greedy, top_k=self.top_k, temperature=self.temperature,
-                         generator=gen, stop=self.stop, guidance=self.guidance)
+            res = self.sample(chunk, rng)
             out += [self._decode(res.decode_ids(b)) for b in range(len(chunk))]
         return out
+
+    @torch.no_grad()
+    def sample(self, texts: Sequence[str], rng: np.random.Generator, repeat: int = 1):
+        """One ``parco.sampling.sample`` call with this generator's settings: ``repeat`` samples of each text
+        (rows in text order), categorical draws seeded from ``rng``."""
+        from parco.sampling import sample
+
+        cond = torch.as_tensor(self.encoder.encode(list(texts)), dtype=torch.float32).repeat_interleave(repeat, 0)
+        gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
+        return sample(self.trans, cond, greedy=self.greedy, top_k=self.top_k, temperature=self.temperature,
+                      generator=gen, stop=self.stop, guidance=self.guidance)
 
 
 class RerankedGenerator:
@@ -127,7 +133,6 @@ class RerankedGenerator:
         from parco.features import decode
         from parco.motion import HumanMotion
         from parco.pipeline import candidate_match, select_candidate
-        from parco.sampling import sample
         from parco.skeleton import skeleton_for
 
         b, sk = self.base, skeleton_for(self.base.dataset)
@@ -135,10 +140,7 @@ class RerankedGenerator:
         out: list[np.ndarray] = []
         for s in range(0, len(texts), per):
             chunk = list(texts[s:s + per])
-            cond = torch.as_tensor(b.encoder.encode(chunk), dtype=torch.float32).repeat_interleave(self.n, 0)
-            gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
-            res = sample(b.trans, cond, greedy=b.greedy, top_k=b.top_k, temperature=b.temperature, generator=gen,
-                         stop=b.stop, guidance=b.guidance)
+            res = b.sample(chunk, rng, repeat=self.n)
             for t, text in enumerate(chunk):
                 feats = [b._decode(res.decode_ids(t * self.n + k)) for k in range(self.n)]
                 motions = [HumanMotion(joints=decode(f, b.dataset), fps=sk.fps, skeleton=sk.name, text=text,
