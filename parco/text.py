@@ -34,6 +34,16 @@ Left/right: MiniLM maps "waves with the right hand" and "... left hand" to cosin
 
 Swapping left and right in a prompt swaps the side values (and slots) exactly, so the
 transformer's condition projection can keep the sides apart.
+
+Order in time: ``phases=K`` (spec key ``"phases"``, absent = 0) appends K *phase slots*.
+The prompt is cut into temporal phases at "then", "and then", "after that", "afterwards",
+"next", "finally", "." and ";" (``phase_texts``); phase k (k < K) is embedded whole in
+slot k, and phases past the K-th are averaged into the last slot; missing phases leave
+zeros. "walks forward while waving, then turns left" thus carries "walks forward while
+waving" in slot 0 and "turns left" in slot 1, which a single mean-pooled sentence
+embedding does not keep apart (measured: held-out part accuracy of two- and three-phase
+prompts is half that of one-phase prompts without them, docs/results.md). Condition size
+with ``side="slots", phases=3``: 2694 + 3 x 384 = 3846.
 """
 from __future__ import annotations
 
@@ -47,6 +57,7 @@ import numpy as np
 from parco.errors import ParcoError
 
 SIDE_DIM = 6
+MAX_PHASES = 8
 _ARM_WORDS = {"hand", "hands", "arm", "arms", "wrist", "wrists", "elbow", "elbows", "shoulder", "shoulders",
               "fist", "fists", "palm", "palms", "finger", "fingers", "forearm"}
 _LEG_WORDS = {"leg", "legs", "foot", "feet", "knee", "knees", "ankle", "ankles", "toe", "toes", "heel", "heels",
@@ -104,10 +115,39 @@ def side_clauses(text: str) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def _with_side(emb, texts: list[str], side, embed):
-    """Append the side values (and, for ``side == "slots"``, the slot embeddings) to ``emb``."""
+_PHASE = re.compile(r"\b(?:and then|then|after that|afterwards|next|finally)\b|[.;]")
+
+
+def phase_texts(text: str) -> list[str]:
+    """The temporal phases of ``text`` in order ("X, then Y and then Z" -> [X, Y, Z]), empty ones dropped."""
+    return [p for p in (" ".join(part.replace(",", " ").split()) for part in _PHASE.split(text.lower()))
+            if _WORD.search(p)]
+
+
+def _phase_slots(emb, texts: list[str], phases: int, embed):
+    """(B, phases * dim) phase-slot embeddings (see the module docstring)."""
     import torch
 
+    split = [phase_texts(t) for t in texts]
+    unique = sorted({p for ps in split for p in ps})
+    table = dict(zip(unique, embed(unique))) if unique else {}
+    slots = torch.zeros(len(texts), phases, emb.shape[1], dtype=emb.dtype)
+    for b, ps in enumerate(split):
+        for k, p in enumerate(ps[:phases - 1]):
+            slots[b, k] = table[p]
+        rest = ps[phases - 1:]
+        if rest:
+            slots[b, phases - 1] = torch.stack([table[p] for p in rest]).mean(0)
+    return slots.reshape(len(texts), -1)
+
+
+def _with_side(emb, texts: list[str], side, embed, phases: int = 0):
+    """Append the side values (and, for ``side == "slots"``, the slot embeddings), then ``phases``
+    phase slots, to ``emb``."""
+    import torch
+
+    if phases:
+        return torch.cat([_with_side(emb, texts, side, embed), _phase_slots(emb, texts, phases, embed)], dim=1)
     if not side:
         return emb
     feats = torch.from_numpy(np.stack([side_features(t) for t in texts])) if texts else torch.zeros(0, SIDE_DIM)
@@ -128,11 +168,23 @@ def _with_side(emb, texts: list[str], side, embed):
     return torch.cat(parts, dim=1)
 
 
-def side_dim(side, base_dim: int) -> int:
-    """Condition size for a base embedding of ``base_dim`` and a ``side`` mode (False, True, "slots")."""
+def side_dim(side, base_dim: int, phases: int = 0) -> int:
+    """Condition size for a base embedding of ``base_dim``, a ``side`` mode (False, True, "slots") and
+    ``phases`` phase slots."""
     if side == "slots":
-        return base_dim + SIDE_DIM + SIDE_DIM * base_dim
-    return base_dim + (SIDE_DIM if side else 0)
+        return base_dim + SIDE_DIM + SIDE_DIM * base_dim + phases * base_dim
+    return base_dim + (SIDE_DIM if side else 0) + phases * base_dim
+
+
+def _phase_count(phases) -> int:
+    if isinstance(phases, bool) or not isinstance(phases, int) or not 0 <= phases <= MAX_PHASES:
+        raise TextEncoderError(f"phase slots {phases!r} unusable; expected an integer 0..{MAX_PHASES}")
+    return phases
+
+
+def _spec(kind: str, side, phases: int) -> dict:
+    """The encoder's JSON spec; ``phases`` is written only when used, so older specs stay valid."""
+    return {"kind": kind, "side": side} | ({"phases": phases} if phases else {})
 
 
 def _side_mode(side):
@@ -142,16 +194,17 @@ def _side_mode(side):
 
 
 class MiniLMEncoder:
-    """all-MiniLM-L6-v2 (384-d, L2-normalised mean pooling) + optional side values / slots."""
+    """all-MiniLM-L6-v2 (384-d, L2-normalised mean pooling) + optional side values / slots / phase slots."""
 
     base_dim = 384
 
-    def __init__(self, side=True, backend: str = "torch", max_tokens: int = 256):
+    def __init__(self, side=True, backend: str = "torch", max_tokens: int = 256, phases: int = 0):
         if backend not in ("torch", "sentence-transformers"):
             raise TextEncoderError(f"MiniLM backend {backend!r} unknown; expected 'torch' or 'sentence-transformers'")
         self.side, self.backend, self.max_tokens = _side_mode(side), backend, int(max_tokens)
-        self.dim = side_dim(self.side, self.base_dim)
-        self.spec = {"kind": "minilm", "side": self.side}
+        self.phases = _phase_count(phases)
+        self.dim = side_dim(self.side, self.base_dim, self.phases)
+        self.spec = _spec("minilm", self.side, self.phases)
         self._model = None
 
     @staticmethod
@@ -197,7 +250,7 @@ class MiniLMEncoder:
 
     def encode(self, texts: list[str]):
         texts = list(texts)
-        return _with_side(self.embed(texts), texts, self.side, self.embed)
+        return _with_side(self.embed(texts), texts, self.side, self.embed, self.phases)
 
 
 class CLIPTextEncoder:
@@ -205,12 +258,12 @@ class CLIPTextEncoder:
 
     required = ("config.json", "vocab.json", "merges.txt")
 
-    def __init__(self, model_dir: str | os.PathLike | None = None, side=False):
+    def __init__(self, model_dir: str | os.PathLike | None = None, side=False, phases: int = 0):
         env = os.environ.get("PARCO_CLIP_DIR")
         self.model_dir = Path(model_dir or env or Path.home() / ".cache" / "parco" / "clip-vit-base-patch32")
-        self.side = _side_mode(side)
-        self.dim = side_dim(self.side, 512)
-        self.spec = {"kind": "clip", "side": self.side}
+        self.side, self.phases = _side_mode(side), _phase_count(phases)
+        self.dim = side_dim(self.side, 512, self.phases)
+        self.spec = _spec("clip", self.side, self.phases)
         self._model = self._tok = None
 
     def _check(self) -> None:
@@ -248,7 +301,7 @@ class CLIPTextEncoder:
 
     def encode(self, texts: list[str]):
         texts = list(texts)
-        return _with_side(self.embed(texts), texts, self.side, self.embed)
+        return _with_side(self.embed(texts), texts, self.side, self.embed, self.phases)
 
 
 class PrecomputedEncoder:
@@ -275,8 +328,8 @@ def build_text_encoder(spec: dict, clip_dir: str | os.PathLike | None = None) ->
     """Rebuild the encoder a checkpoint was trained with from its ``spec``."""
     kind = spec.get("kind", "minilm")
     if kind == "minilm":
-        return MiniLMEncoder(side=spec.get("side", True))
+        return MiniLMEncoder(side=spec.get("side", True), phases=spec.get("phases", 0))
     if kind == "clip":
-        return CLIPTextEncoder(clip_dir, side=spec.get("side", False))
+        return CLIPTextEncoder(clip_dir, side=spec.get("side", False), phases=spec.get("phases", 0))
     raise TextEncoderError(f"text encoder kind {kind!r} unknown; expected 'minilm' or 'clip' "
                            "(or pass --text-feature FEAT.npy)")

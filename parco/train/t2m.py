@@ -44,6 +44,7 @@ class T2MTrainConfig:
     preset: str = "paper"
     text_encoder: str = "minilm"   # "minilm" (384 + 6 side values) or "clip" (512, local dir)
     side: bool | str = "slots"     # left/right conditioning (parco.text): False, True (6 values) or "slots"
+    phases: int = 0                # phase slots (parco.text): the first K temporal phases embedded apart
     text_cache: str | None = None  # per-caption condition cache (default OUT/text_features.pt)
     clip_dir: str | None = None
     fuse: bool = True              # coordination on/off (ablation)
@@ -169,16 +170,36 @@ def validate(model, items: Items, feats: torch.Tensor, vocab: Vocab, cfg: T2MTra
     return out
 
 
-def init_transformer(path: str, model) -> None:
-    """Copy the transformer weights of checkpoint ``path`` into ``model`` (same config, strict)."""
-    from parco.errors import ContractError
+def init_transformer(path: str, model, spec: dict) -> None:
+    """Copy the transformer weights of checkpoint ``path`` into ``model`` (same config, strict).
 
-    source = load_bundle(path, need_transformer=True).transformer
-    if source.cfg != model.cfg:
-        diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.cfg, k, None) != v)
+    One widening is allowed: a source trained with fewer phase slots (text spec otherwise equal) has a
+    condition that is a prefix of the new one, so its condition projections are copied into the first
+    columns and the new columns start at zero: the fine-tune starts from the source's exact outputs."""
+    from dataclasses import replace
+
+    from parco.errors import ContractError
+    from parco.text import side_dim
+
+    source = load_bundle(path, need_transformer=True)
+    src_spec = dict(source.text_encoder or {})
+    state = source.transformer.state_dict()
+    src_phases, new_phases = src_spec.pop("phases", 0), spec.get("phases", 0)
+    widen = (src_phases < new_phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
+             and source.transformer.cfg == replace(model.cfg, cond_dim=source.transformer.cfg.cond_dim))
+    if widen:
+        width = source.transformer.cfg.cond_dim
+        base = (model.cfg.cond_dim - width) // (new_phases - src_phases)  # the sentence embedding's size
+        if side_dim(spec.get("side"), base, src_phases) != width:
+            raise ContractError(path, "--init checkpoint's condition is not a prefix of the new one")
+        for name, w in model.state_dict().items():
+            if name.endswith("cond_emb.weight"):
+                state[name] = torch.cat([state[name], w.new_zeros(w.shape[0], w.shape[1] - width)], dim=1)
+    elif source.transformer.cfg != model.cfg:
+        diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.transformer.cfg, k, None) != v)
         raise ContractError(path, f"--init checkpoint's transformer config differs in {', '.join(diff)}; "
                                   "pass the same --preset/--set values it was trained with")
-    model.load_state_dict(source.state_dict())
+    model.load_state_dict(state)
 
 
 def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
@@ -189,8 +210,9 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     dist = loop.Dist.setup(cfg.device, cfg.threads)
     run = RunDir(cfg.out, "t2m", cfg, is_main=dist.is_main)
     bundle = load_bundle(cfg.vq, with_transformer=False)
-    spec = {"kind": cfg.text_encoder, "side": cfg.side}
-    encoder = build_text_encoder(spec, clip_dir=cfg.clip_dir)
+    encoder = build_text_encoder({"kind": cfg.text_encoder, "side": cfg.side, "phases": cfg.phases},
+                                 clip_dir=cfg.clip_dir)
+    spec = encoder.spec
     captions: dict[str, int] = {}
     train = build_items(tokens_path(cfg.tokens, "train"), cfg.data, "train", captions)
     val = build_items(tokens_path(cfg.tokens, "val"), cfg.data, "val", captions)
@@ -207,7 +229,7 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     if resume and run.has_state():
         state = run.resume(model, opt)
     elif cfg.init:
-        init_transformer(cfg.init, model)
+        init_transformer(cfg.init, model, spec)
     net = dist.wrap(model)
     meta = {"dataset": bundle.dataset, "vq_checkpoint": str(cfg.vq), "fps": dataset_fps(bundle.dataset),
             "train_items": len(train.codes), "val_items": len(val.codes), "captions": len(captions),

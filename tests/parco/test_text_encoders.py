@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from parco.text import (SIDE_DIM, CLIPTextEncoder, MiniLMEncoder, PrecomputedEncoder, TextEncoder,
-                        TextEncoderError, build_text_encoder, side_clauses, side_features)
+                        TextEncoderError, build_text_encoder, phase_texts, side_clauses, side_features)
 
 PROMPTS = ["a person waves with the right hand", "a person waves with the left hand",
            "someone walks forward and then turns left", "", "Ünïcode: 人が歩く — kicks with the right leg"]
@@ -106,6 +106,38 @@ def test_slot_condition_swaps_exactly_under_left_right_exchange(minilm):
     assert sa[0].norm() > 0.99 and sa[3].norm() > 0.99 and sa[1].norm() == 0 and sa[2].norm() == 0
     assert torch.cosine_similarity(a, b, dim=0) < 0.7
     assert torch.allclose(a[:390], minilm.encode([text])[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("a woman walks straight ahead, then turns right in place, then claps.",
+     ["a woman walks straight ahead", "turns right in place", "claps"]),
+    ("someone jumps and waves, and then kicks; after that sits down. finally bows",
+     ["someone jumps and waves", "kicks", "sits down", "bows"]),
+    ("a person waves the left hand", ["a person waves the left hand"]),
+    ("Then.", []),
+])
+def test_phase_texts_golden(text, expected):
+    assert phase_texts(text) == expected
+
+
+def test_phase_slots_hold_each_phase_in_order(minilm):
+    """Slot k is phase k's own embedding, phases past the last slot are averaged into it, missing phases
+    are zeros, and the condition before the phase slots is the plain slot encoder's."""
+    enc = MiniLMEncoder(side="slots", phases=2)
+    text = "a man walks forward while waving, then turns left, after that sits down"
+    one = "a man claps"
+    cond = enc.encode([text, one])
+    assert enc.dim == cond.shape[1] == 384 + 6 + 6 * 384 + 2 * 384
+    assert enc.spec == {"kind": "minilm", "side": "slots", "phases": 2}
+    slots = cond[:, -2 * 384:].view(2, 2, 384)
+    walk, turn, sit, clap = minilm.embed(["a man walks forward while waving", "turns left", "sits down", one])
+    assert torch.allclose(slots[0, 0], walk, atol=1e-5)
+    assert torch.allclose(slots[0, 1], (turn + sit) / 2, atol=1e-5)
+    assert torch.allclose(slots[1, 0], clap, atol=1e-5) and slots[1, 1].abs().max() == 0
+    assert torch.allclose(cond[:, :-2 * 384], MiniLMEncoder(side="slots").encode([text, one]), atol=1e-5)
+    assert "phases" not in MiniLMEncoder(side="slots").spec  # older specs (and caches keyed by them) unchanged
+    with pytest.raises(TextEncoderError, match="phase slots"):
+        MiniLMEncoder(phases=-1)
 
 
 def _tiny_clip_dir(path):

@@ -100,6 +100,24 @@ def test_t2m_fine_tune_from_a_checkpoint_with_null_conditions(trained):
         train_t2m(T2MTrainConfig(**{**other.__dict__, "init": str(source / "last"), "overrides": ("n_layers=1",)}))
 
 
+def test_t2m_fine_tune_widens_a_checkpoint_to_phase_slots(trained):
+    """--init from a run without phase slots: its condition is a prefix of the new one, the new columns start
+    at zero, so the widened model's step-0 validation is exactly the source's; narrowing is refused."""
+    from parco.errors import ContractError
+
+    root, data, _ = trained
+    source = train_t2m(_t2m_cfg(root, data, "ph_source", 20))
+    cfg = _t2m_cfg(root, data, "ph", 10)
+    tuned = train_t2m(T2MTrainConfig(**{**cfg.__dict__, "init": str(source / "last"), "phases": 2}))
+    assert _rows(tuned / "val.csv")[0]["val_loss"] == _rows(source / "val.csv")[-1]["val_loss"]
+    bundle = load_bundle(tuned / "last")
+    assert bundle.text_encoder == load_bundle(source / "last").text_encoder | {"phases": 2}
+    assert bundle.transformer.cfg.cond_dim == load_bundle(source / "last").transformer.cfg.cond_dim + 2 * 384
+    back = _t2m_cfg(root, data, "ph_back", 10)
+    with pytest.raises(ContractError, match="cond_dim"):
+        train_t2m(T2MTrainConfig(**{**back.__dict__, "init": str(tuned / "last")}))
+
+
 def test_resume_drops_log_rows_written_after_the_saved_state(trained):
     """A run stopped between two saves has logged steps that the resumed run does again."""
     root, data, _ = trained
