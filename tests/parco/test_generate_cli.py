@@ -82,7 +82,8 @@ def test_text_feature_replaces_encoder(ckpt_dir, tmp_path, capsys):
     np.save(feat, np.zeros(10, np.float32))
     rc, _, err = _run(capsys, "x", "-o", str(tmp_path / "f2.npz"), "--checkpoint", str(ckpt_dir),
                       "--text-feature", str(feat))
-    assert rc == 2 and "expects 2694" in err and len(err.strip().splitlines()) == 1
+    dim = model.condition(PROMPT).shape[1]
+    assert rc == 2 and f"expects {dim}" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("text, extra, needle", [
