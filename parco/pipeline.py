@@ -40,7 +40,7 @@ class StageFailed(BridgeError):
     exit_code = 3
 
     def __init__(self, stage: str, message: str, out_dir: Path | None = None):
-        self.stage, self.out_dir = stage, out_dir
+        self.stage, self.message, self.out_dir = stage, message, out_dir
         where = f" (outputs so far in {out_dir})" if out_dir else ""
         super().__init__(f"stage '{stage}' failed: {message}{where}")
 
@@ -59,6 +59,9 @@ class RunResult:
     stages: list[StageResult] = field(default_factory=list)
     files: dict[str, Path] = field(default_factory=dict)
     cleanup: dict | None = None      # the foot cleanup's report (``CleanupReport.to_dict``), when it ran
+    # which candidate was used and which were tried before it: ``{"used", "of", "order", "tried"}``,
+    # ``tried`` = [{"candidate", "stage", "reason"}] in ranking order (None with a single sample)
+    candidates: dict | None = None
 
     @property
     def total_s(self) -> float:
@@ -147,29 +150,73 @@ def candidate_match(text: str, motions: list, checkpoint: str | Path | None = No
     return [round(float(x), 4) for x in ev.text_match(text, feats)]
 
 
+# Added to the balance score of a candidate with a flight: a frame where both toes are above the robot's
+# contact height after the foot cleanup (``flight_frames``).  A robot cannot fly, and the retargeter plants
+# no sole there, so such a candidate is ranked after every flight-free balanced one whatever its text match
+# (more than ``BALANCE_SLACK_M``), and before every short one (less than 1): on the walk-and-wave prompt at
+# 5 s, seeds 1 and 5 kept a candidate with a 3-4 frame flight that failed the balance check (docs/results.md,
+# session 5); a pool where every candidate flies keeps its order.
+FLIGHT_COST = 0.5
+
+
+def flight_frames(motion, cfg) -> int:
+    """Frames of ``motion`` where both toes are more than ``cfg.height_m`` above the floor
+    (``parco.cleanup.foot_measures``: the cleanup's and the retargeter's contact measure)."""
+    from parco.cleanup import foot_measures
+
+    height, _ = foot_measures(motion.joints, motion.fps)
+    return int((height > cfg.height_m).all(axis=1).sum())
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """``rank_candidates``' answer: the candidates in pool order and the order to try them in."""
+
+    order: tuple[int, ...]       # pool indices, best first (``candidate_order``)
+    cleaned: tuple               # (cleaned ``HumanMotion``, ``CleanupReport``) per candidate, pool order
+    scores: tuple[float, ...]    # balance score per candidate (lower is better)
+    flights: tuple[int, ...]     # ``flight_frames`` per cleaned candidate
+    match: tuple[float, ...] | None = None
+
+
+def rank_candidates(motions: list, robot="default", *, match: list[float] | None = None) -> Ranking:
+    """Clean every candidate and rank them.  Balance score: ``CleanupReport.support_distance_m`` (mean
+    pelvis distance from the planted feet: the static-balance measure a quasi-static robot gait needs),
+    + ``FLIGHT_COST`` for a candidate with a flight after the cleanup (``flight_frames``), +1 for
+    candidates shorter than ``MIN_CANDIDATE_S``.  Order: ``candidate_order`` (without ``match``: by balance
+    score; with ``match``, ``candidate_match(text, motions, checkpoint)``: the balanced candidates first,
+    score within ``BALANCE_SLACK_M`` of the best, by text match)."""
+    cfg = cleanup_config(robot)
+    cleaned = tuple(cleanup(m, robot, cfg=cfg) for m in motions)
+    flights = tuple(flight_frames(c, cfg) for c, _ in cleaned)
+    scores = tuple(rep.support_distance_m + (FLIGHT_COST if f else 0.0)
+                   + (1.0 if m.duration_s < MIN_CANDIDATE_S else 0.0)
+                   for m, (_, rep), f in zip(motions, cleaned, flights))
+    return Ranking(tuple(candidate_order(list(scores), match)), cleaned, scores, flights,
+                   None if match is None else tuple(match))
+
+
 def select_candidate(motions: list, robot="default", *,
                      match: list[float] | None = None) -> tuple[int, object, object, list[float]]:
-    """Clean every candidate and pick one.  Balance score: ``CleanupReport.support_distance_m`` (mean
-    pelvis distance from the planted feet: the static-balance measure a quasi-static robot gait needs),
-    +1 for candidates shorter than ``MIN_CANDIDATE_S``.  Without ``match``: the lowest balance
-    score.  With ``match`` (``candidate_match(text, motions, checkpoint)``): among the balanced candidates (score within ``BALANCE_SLACK_M`` of the best, so a short or
-    clearly unbalanced candidate still loses) the best text match, ties to the lower balance score.
-    Returns (index, cleaned motion, its report, every balance score)."""
-    cfg = cleanup_config(robot)
-    cleaned = [cleanup(m, robot, cfg=cfg) for m in motions]
-    scores = [rep.support_distance_m + (1.0 if m.duration_s < MIN_CANDIDATE_S else 0.0)
-              for m, (_, rep) in zip(motions, cleaned)]
-    i = pick_candidate(scores, match)
-    return i, cleaned[i][0], cleaned[i][1], scores
+    """The first of ``rank_candidates``: (index, cleaned motion, its report, every balance score)."""
+    r = rank_candidates(motions, robot, match=match)
+    i = r.order[0]
+    return i, r.cleaned[i][0], r.cleaned[i][1], list(r.scores)
+
+
+def candidate_order(scores: list[float], match: list[float] | None = None) -> list[int]:
+    """Every candidate index, best first, by balance ``scores`` (lower is better) and text ``match``
+    (higher is better; None: balance only): the balanced ones (within ``BALANCE_SLACK_M`` of the best
+    score) by match, ties to the lower score, then the others the same way.  Stable: equal keys keep pool order."""
+    if match is None:
+        return sorted(range(len(scores)), key=scores.__getitem__)
+    best = min(scores)
+    return sorted(range(len(scores)), key=lambda k: (scores[k] > best + BALANCE_SLACK_M, -match[k], scores[k]))
 
 
 def pick_candidate(scores: list[float], match: list[float] | None = None) -> int:
-    """``select_candidate``'s rule on precomputed balance ``scores`` (lower is better) and text ``match``
-    (higher is better; None: balance only)."""
-    if match is None:
-        return min(range(len(scores)), key=scores.__getitem__)
-    best = min(scores)
-    return min(range(len(scores)), key=lambda k: (scores[k] > best + BALANCE_SLACK_M, -match[k], scores[k]))
+    """The first of ``candidate_order``: ``select_candidate``'s rule on precomputed scores."""
+    return candidate_order(scores, match)[0]
 
 
 def cleanup_config(robot="default"):
@@ -229,6 +276,10 @@ def stream(traj, report, robot="default", *, port: str = "virtual", baud: int = 
     report_dict = report.to_dict() if hasattr(report, "to_dict") else report
     return stream_trajectory(traj, _robot(robot).servo_map_path, port=port, baud=baud, report=report_dict,
                              force=force, log_path=log_path, realtime=realtime)
+
+
+# result.files keys of one candidate's retarget and check (dropped when the next candidate is tried)
+ATTEMPT_FILES = ("trajectory", "report", "html", "video")
 
 
 def _slug(text: str) -> str:
@@ -292,24 +343,52 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         result.files["motion_raw" if clean_feet else "motion"] = path
         return motion, f"{motion.n_frames} frames ({motion.duration_s:.1f} s) -> {path}", True
 
-    def do_cleanup():
-        pick = ""
-        if candidates > 1:
-            match = candidate_match(text, motion, checkpoint)
-            i, cleaned, rep, scores = select_candidate(motion, robot_spec, match=match)
-            motion[i].save(out / "motion_raw.npz")
-            result.files["motion_raw"] = out / "motion_raw.npz"
-            pick = (f"candidate {i} of {candidates}, {cleaned.n_frames} frames ({cleaned.duration_s:.1f} s) "
-                    "(support distance " + " / ".join(f"{x:.3f}" for x in scores) + " m"
-                    + (", text match " + " / ".join(f"{x:.3f}" for x in match) if match else "") + "); ")
-            result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": scores, "candidate_match": match}
-        else:
-            cleaned, rep = cleanup(motion, robot_spec)
-            result.cleanup = rep.to_dict()
+    ranking: dict = {}
+
+    def use_candidate(i: int, rep) -> Path:
+        """Write candidate ``i``'s raw and cleaned motion; drop what an earlier candidate's retarget and check
+        wrote, so that the out dir never mixes two candidates' contracts."""
+        for key in ATTEMPT_FILES:
+            path = result.files.pop(key, None)
+            if path is not None:
+                Path(path).unlink(missing_ok=True)
+        for png in out.glob("plot_*.png"):
+            png.unlink()
+        raw, cleaned = ranking["pool"][i], ranking["r"].cleaned[i][0]
+        raw.save(out / "motion_raw.npz")
+        result.files["motion_raw"] = out / "motion_raw.npz"
         path = out / "motion.npz"
         cleaned.save(path)
         result.files["motion"] = path
-        return cleaned, f"{pick}{rep.summary()} -> {path}", True
+        result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": list(ranking["r"].scores),
+                                          "candidate_match": match_list(), "candidate_order": list(ranking["r"].order),
+                                          "flight_frames": list(ranking["r"].flights)}
+        return path
+
+    def match_list():
+        m = ranking["r"].match
+        return None if m is None else list(m)
+
+    def do_cleanup():
+        if candidates > 1:
+            r = rank_candidates(motion, robot_spec, match=candidate_match(text, motion, checkpoint))
+            ranking.update(pool=motion, r=r)
+            i = r.order[0]
+            cleaned, rep = r.cleaned[i]
+            path = use_candidate(i, rep)
+            match = match_list()
+            pick = (f"candidate {i} of {candidates}, {cleaned.n_frames} frames ({cleaned.duration_s:.1f} s) "
+                    "(support distance " + " / ".join(f"{x:.3f}" for x in r.scores) + " m"
+                    + (", text match " + " / ".join(f"{x:.3f}" for x in match) if match else "")
+                    + (", flight frames " + " / ".join(map(str, r.flights)) if any(r.flights) else "")
+                    + "; order " + ",".join(map(str, r.order)) + "); ")
+            return cleaned, f"{pick}{rep.summary()} -> {path}", True
+        cleaned, rep = cleanup(motion, robot_spec)
+        result.cleanup = rep.to_dict()
+        path = out / "motion.npz"
+        cleaned.save(path)
+        result.files["motion"] = path
+        return cleaned, f"{rep.summary()} -> {path}", True
 
     plan: dict = {"gait": "dynamic", "fallback_from": None}
 
@@ -348,7 +427,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     def do_check():
         report = check(traj, robot_spec)
         summ = plan.get("summary", {})
-        report = replace(report, extra={**report.extra, "retarget": plan_record(summ, plan["fallback_from"])})
+        extra = {**report.extra, "retarget": plan_record(summ, plan["fallback_from"])}
+        if result.candidates is not None:
+            extra["candidate"] = {"index": result.candidates["used"], "of": result.candidates["of"],
+                                  "failed_before": list(result.candidates["tried"])}
+        report = replace(report, extra=extra)
         path = out / "report.json"
         report.save(path)
         result.files["report"] = path
@@ -380,17 +463,49 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         rate_s = f" at {rate:.0f} Hz" if isinstance(rate, (int, float)) else ""
         return summary, f"{cycles} cycles to {port}{rate_s} -> {path}", not summary.get("errors")
 
+    def attempt():
+        """Retarget and check the current motion (with the static fallback); StageFailed when it fails."""
+        nonlocal traj, report
+        plan.update(gait="dynamic", fallback_from=None)
+        traj = stage("retarget", do_retarget)
+        report = stage("check", do_check)
+        if plan["gait"] == "static" and plan["fallback_from"] and not report.passed:   # once
+            traj = stage("retarget", do_retarget)
+            report = stage("check", do_check)
+        return traj, report
+
+    traj = report = None
     say(f"parco run: {text!r} -> {out}")
     motion = stage("generate", do_generate)
     if clean_feet:
         motion = stage("cleanup", do_cleanup)
-    traj = stage("retarget", do_retarget)
-    report = stage("check", do_check)
-    if plan["gait"] == "static" and plan["fallback_from"] and not report.passed:   # once
-        traj = stage("retarget", do_retarget)
-        report = stage("check", do_check)
-    if port:
-        stage("stream", do_stream)
+    if not ranking:
+        traj, report = attempt()
+    else:       # the next candidate of the same ranking when one fails retarget or check (not with --force)
+        order = ranking["r"].order
+        result.candidates = {"used": order[0], "of": candidates, "order": list(order), "tried": []}
+        for n, i in enumerate(order):
+            if n:
+                motion, rep = ranking["r"].cleaned[i]
+                result.candidates["used"] = i
+                path = use_candidate(i, rep)
+                say(f"  next      candidate {i} of {candidates} (rank {n + 1}), {motion.n_frames} frames: "
+                    f"{rep.summary()} -> {path}")
+            try:
+                traj, report = attempt()
+                break
+            except StageFailed as exc:
+                why = exc.message.split(" -> ")[0]
+                result.candidates["tried"].append({"candidate": i, "stage": exc.stage, "reason": why})
+                if n == len(order) - 1:
+                    tried = "; ".join(f"{t['candidate']} ({t['stage']}: {t['reason']})"
+                                      for t in result.candidates["tried"])
+                    raise StageFailed(exc.stage, f"all {candidates} candidates failed, in ranking order: {tried}; "
+                                      f"the out dir holds candidate {i}'s contracts", out) from exc
+                say(f"  candidate {i} failed the {exc.stage} stage; trying the next in the ranking")
+        if len(result.candidates["tried"]):
+            say(f"  candidate {result.candidates['used']} of {candidates} used after "
+                + ", ".join(f"{t['candidate']} ({t['stage']})" for t in result.candidates["tried"]) + " failed")
     say(f"  total     {result.total_s:6.2f} s")
     return result
 

@@ -1,0 +1,168 @@
+"""``parco run`` with several candidates: the next one in the ranking when one fails; the flight cost of the ranking.
+
+The pools are real small motions (synthetic walks, cleaned, retargeted and checked for real); only the
+verdict of chosen checks is forced, through the public ``pipeline.check``."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from parco import pipeline
+from parco.motion import HumanMotion
+from retarget.synthetic import synthetic_clip
+from retarget.trajectory import JointTrajectory
+from sim.report import BalanceReport
+
+FPS = 20.0
+TEXT = "a person walks forward"
+
+
+def _walk(seconds: float, seed: int) -> HumanMotion:
+    return HumanMotion(joints=synthetic_clip("walk", seconds, fps=FPS, seed=seed), fps=FPS, text=TEXT)
+
+
+@pytest.fixture
+def pool(monkeypatch):
+    """Two walks of different lengths (so the files tell them apart) as the generate stage's batch."""
+    walks = [_walk(1.5, 1), _walk(1.8, 2)]
+    monkeypatch.setattr(pipeline, "generate_candidates", lambda *a, **k: list(walks))
+    return walks
+
+
+def _failing_checks(monkeypatch, fail):
+    """Wrap the real check: ``fail(k)`` (k = 0, 1, ... in call order) forces a failed verdict."""
+    real, calls = pipeline.check, []
+
+    def check(traj, robot="default", *, settings=None):
+        rep = real(traj, robot, settings=settings)
+        calls.append(traj.n_frames)
+        if fail(len(calls) - 1):
+            return dataclasses.replace(rep, passed=False, reason=f"falls at t=0.50 s: forced by the test ({len(calls)})")
+        return rep
+
+    monkeypatch.setattr(pipeline, "check", check)
+    return calls
+
+
+def _contracts_agree(out, raw_frames: int):
+    """motion_raw/motion/traj/report in ``out`` all belong to one candidate (of ``raw_frames`` frames)."""
+    raw, motion = HumanMotion.load(out / "motion_raw.npz"), HumanMotion.load(out / "motion.npz")
+    assert raw.n_frames == motion.n_frames == raw_frames
+    traj = JointTrajectory.load(out / "traj.npz")
+    report = json.loads((out / "report.json").read_text())
+    assert report["trajectory_hash"] == traj.content_hash()
+    return report
+
+
+def test_run_takes_the_next_candidate_when_the_first_fails_the_check(tmp_path, pool, monkeypatch):
+    order = pipeline.rank_candidates(pool).order
+    first, second = order
+    calls = _failing_checks(monkeypatch, lambda k: k < 2)      # candidate `first`: dynamic plan and static fallback
+    lines = []
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=lines.append, candidates=2)
+    assert len(calls) == 3
+    assert res.candidates["used"] == second and res.candidates["order"] == [first, second]
+    assert [t["candidate"] for t in res.candidates["tried"]] == [first]
+    assert res.candidates["tried"][0]["stage"] == "check" and "forced by the test (2)" in res.candidates["tried"][0]["reason"]
+    assert [s.name for s in res.stages] == ["generate", "cleanup", "retarget", "check", "retarget", "check",
+                                            "retarget", "check"]
+    text = "\n".join(lines)
+    assert f"candidate {first} failed the check stage" in text and f"next      candidate {second} of 2" in text
+    assert f"candidate {second} of 2 used after {first} (check) failed" in text
+    report = _contracts_agree(tmp_path / "r", pool[second].n_frames)
+    assert report["passed"] is True
+    assert report["extra"]["candidate"]["index"] == second
+    assert [t["candidate"] for t in report["extra"]["candidate"]["failed_before"]] == [first]
+    assert res.cleanup["candidate"] == second
+
+
+def test_a_passing_first_candidate_is_the_only_one_retargeted(tmp_path, pool, monkeypatch):
+    calls = _failing_checks(monkeypatch, lambda k: False)
+    lines = []
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=lines.append, candidates=2)
+    assert len(calls) == 1 and res.candidates["tried"] == []
+    assert res.candidates["used"] == res.candidates["order"][0]
+    assert not any("next  " in line or "used after" in line for line in lines)
+
+
+def test_all_candidates_failing_is_one_line_error_and_the_out_dir_holds_the_last(tmp_path, pool, monkeypatch, capsys):
+    _failing_checks(monkeypatch, lambda k: True)
+    out = tmp_path / "r"
+    args = pipeline.build_parser("parco run").parse_args([TEXT, "--out", str(out), "--stream", "none",
+                                                         "--candidates", "2"])
+    assert pipeline.main(args) == pipeline.StageFailed.exit_code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    order = pipeline.rank_candidates(pool).order
+    assert "stage 'check' failed: all 2 candidates failed" in err[0]
+    assert f"{order[0]} (check: balance FAIL (falls" in err[0] and f"candidate {order[1]}'s contracts" in err[0]
+    report = _contracts_agree(out, pool[order[1]].n_frames)
+    assert report["passed"] is False and report["extra"]["candidate"]["index"] == order[1]
+    assert not (out / "stream_log.jsonl").exists()
+
+
+def test_a_later_retarget_failure_leaves_no_earlier_candidates_trajectory(tmp_path, pool, monkeypatch):
+    """Candidate 1 fails the check, candidate 2 fails retargeting: no traj/report of candidate 1 stays."""
+    from retarget.errors import RetargetError
+
+    _failing_checks(monkeypatch, lambda k: True)
+    real, n = pipeline.retarget, []
+
+    def retarget(motion, *a, **k):
+        n.append(motion.n_frames)
+        if len(n) > 2:                            # after the first candidate's two plans
+            raise RetargetError("the IK diverged: forced by the test")
+        return real(motion, *a, **k)
+
+    monkeypatch.setattr(pipeline, "retarget", retarget)
+    out = tmp_path / "r"
+    with pytest.raises(pipeline.StageFailed) as info:
+        pipeline.run(TEXT, out_dir=out, port=None, echo=None, candidates=2)
+    assert info.value.stage == "retarget" and "\n" not in str(info.value)
+    last = pipeline.rank_candidates(pool).order[1]
+    assert HumanMotion.load(out / "motion.npz").n_frames == pool[last].n_frames
+    for name in ("traj.npz", "report.json", "report.html"):
+        assert not (out / name).exists(), name
+    assert not list(out.glob("plot_*.png"))
+
+
+def test_force_keeps_the_first_candidate(tmp_path, pool, monkeypatch):
+    calls = _failing_checks(monkeypatch, lambda k: True)
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=None, candidates=2, force=True)
+    assert len(calls) == 1 and res.candidates["used"] == res.candidates["order"][0] and res.candidates["tried"] == []
+
+
+def test_candidate_order_ranks_every_candidate_and_starts_with_the_pick():
+    scores = [0.10, 0.11, 0.10 + pipeline.BALANCE_SLACK_M + 0.01, 1.05]
+    match = [0.2, 0.5, 0.9, 0.1]
+    assert pipeline.candidate_order(scores) == [0, 1, 2, 3]
+    assert pipeline.candidate_order(scores, match) == [1, 0, 2, 3]     # balanced by match, then the rest by match
+    assert pipeline.candidate_order(scores, match)[0] == pipeline.pick_candidate(scores, match)
+    assert pipeline.candidate_order([0.1, 0.1], [0.3, 0.3]) == [0, 1]   # equal keys: pool order
+
+
+def _flying(walk: HumanMotion, frames=slice(10, 14), lift=0.12) -> HumanMotion:
+    j = walk.joints.copy()
+    j[frames, :, 1] += lift                     # the whole body off the floor for 4 frames (y up)
+    return dataclasses.replace(walk, joints=j)
+
+
+def test_a_flight_after_the_cleanup_costs_FLIGHT_COST():
+    walk = _walk(2.0, 1)
+    cfg = pipeline.cleanup_config()
+    assert pipeline.flight_frames(walk, cfg) == 0
+    assert pipeline.flight_frames(_flying(walk), cfg) == 4
+    r = pipeline.rank_candidates([_flying(walk), walk], match=[0.9, 0.1])
+    assert r.flights[0] > 0 and r.flights[1] == 0
+    # the flight costs more than the balance slack: the better text match loses to the flight-free walk
+    assert pipeline.FLIGHT_COST > pipeline.BALANCE_SLACK_M and r.order == (1, 0)
+    assert np.isclose(r.scores[0] - r.scores[1],
+                      pipeline.FLIGHT_COST + r.cleaned[0][1].support_distance_m - r.cleaned[1][1].support_distance_m)
+    # ... but less than a short clip's cost; a pool where every candidate flies is ranked as without the cost
+    short = dataclasses.replace(walk, joints=walk.joints[:12])
+    assert pipeline.rank_candidates([short, _flying(walk)]).order == (1, 0)
+    both = pipeline.rank_candidates([_flying(walk), _flying(_walk(2.0, 2))], match=[0.1, 0.9])
+    assert both.order == (1, 0)
