@@ -4,7 +4,8 @@ Runs the CLI in fresh interpreters (so model loading and imports are counted), o
 and prints one row per run (the stage it stopped at and why, the balance mode's gait plan and
 retime factor), then per-stage medians and the whole wall time.  A run whose dynamic-gait plan
 fails the check re-plans once with the static gait (``parco.pipeline.needs_static_fallback``);
-its retarget and check times are the sums of both tries.  ``--configs default,clean1,raw`` runs every seed in each configuration side by
+its retarget and check times are the sums of both tries; so are those of a run whose candidate fails
+and the next one of the ranking is tried (column "cand": the candidate used, "+N": after N failed).  ``--configs default,clean1,raw`` runs every seed in each configuration side by
 side (the default; the foot cleanup with a single sample; no foot cleanup).
 
     python benchmarks/e2e.py [--seeds 0-4] [--length 5 | --length model] [--text "..."]
@@ -38,7 +39,7 @@ def one_run(text: str, length: str, seed: int, out: Path, stream: str, extra: li
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    times: dict = {"failed": None, "frames": None, "gait": None, "retime": None}
+    times: dict = {"failed": None, "frames": None, "gait": None, "retime": None, "cand": None}
     if proc.returncode != 0:
         last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
         times["failed"] = last
@@ -52,9 +53,13 @@ def one_run(text: str, length: str, seed: int, out: Path, stream: str, extra: li
             times["gait"] = (g.group(1) + ("*" if g.group(2) else "")) if g else "none"
             times["retime"] = float(r.group(1)) if r else None
         f = (re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)
-             or re.match(r"\s+cleanup\s+[\d.]+ s\s+candidate \d+ of \d+, (\d+) frames", line))
+             or re.match(r"\s+(?:cleanup\s+[\d.]+ s|next)\s+candidate (\d+) of \d+(?: \(rank \d+\))?, (\d+) frames",
+                         line))
         if f:
-            times["frames"] = int(f.group(1))
+            times["frames"] = int(f.groups()[-1])
+            if len(f.groups()) == 2:
+                tries = 0 if times["cand"] is None else int(times["cand"].split("+")[1]) + 1
+                times["cand"] = f"{f.group(1)}+{tries}"
     return wall, times
 
 
@@ -80,11 +85,12 @@ def report(label: str, runs: list[tuple[int, float, dict]], args) -> None:
     ok = [r for r in runs if not r[2]["failed"]]
     print(f"\n== {label}: {len(ok)}/{len(runs)} completed every stage "
           f"(text={args.text!r}, length={args.length}, stream={args.stream})")
-    print(f"{'seed':>4} {'frames':>6} {'wall s':>7} {'gait':>9} {'retime':>6}  outcome   (gait*: static fallback "
-          f"after the dynamic plan failed the check)")
+    print(f"{'seed':>4} {'frames':>6} {'wall s':>7} {'gait':>9} {'retime':>6} {'cand':>5}  outcome   (gait*: static "
+          f"fallback after the dynamic plan failed the check; cand: the candidate used +N after N failed)")
     for seed, wall, t in runs:
         rt = f"x{t['retime']:.2f}" if t["retime"] is not None else "?"
-        print(f"{seed:>4} {str(t['frames'] or '?'):>6} {wall:7.2f} {str(t['gait']):>9} {rt:>6}  {_outcome(t)}")
+        print(f"{seed:>4} {str(t['frames'] or '?'):>6} {wall:7.2f} {str(t['gait']):>9} {rt:>6} {t['cand'] or '-':>5}  "
+              f"{_outcome(t)}")
     print(f"{'stage':<10} {'median s':>9} {'min s':>7} {'max s':>7} {'runs':>5}")
     for s in STAGES:
         v = [t[s] for _, _, t in runs if s in t]

@@ -282,6 +282,13 @@ def stream(traj, report, robot="default", *, port: str = "virtual", baud: int = 
 ATTEMPT_FILES = ("trajectory", "report", "html", "video")
 
 
+def _first_clause(reason: str, limit: int = 90) -> str:
+    """The head of a failure reason for a one-line summary ("cop_on_edge at t=4.73 s: contact CoP ..." ->
+    "cop_on_edge at t=4.73 s"); the full reason stays in ``RunResult.candidates`` and ``report.json``."""
+    head = reason.split(": ")[0]
+    return head if len(head) <= limit else head[:limit - 3] + "..."
+
+
 def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:40] or "motion"
 
@@ -445,6 +452,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
             result.files["video"] = Path(video)
         html = write_html(out, traj, report, video=video)
         result.files["html"] = Path(html)
+        plan["report"] = report
         verdict = "PASS" if report.passed else f"FAIL ({report.reason})"
         if needs_static_fallback(summ, report) and not force:
             plan["fallback_from"] = {"gait": "dynamic", "passed": False, "reason": report.reason,
@@ -466,7 +474,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     def attempt():
         """Retarget and check the current motion (with the static fallback); StageFailed when it fails."""
         nonlocal traj, report
-        plan.update(gait="dynamic", fallback_from=None)
+        plan.update(gait="dynamic", fallback_from=None, report=None)
         traj = stage("retarget", do_retarget)
         report = stage("check", do_check)
         if plan["gait"] == "static" and plan["fallback_from"] and not report.passed:   # once
@@ -495,10 +503,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
                 traj, report = attempt()
                 break
             except StageFailed as exc:
-                why = exc.message.split(" -> ")[0]
+                checked = exc.stage == "check" and plan.get("report") is not None
+                why = plan["report"].reason if checked else exc.message
                 result.candidates["tried"].append({"candidate": i, "stage": exc.stage, "reason": why})
                 if n == len(order) - 1:
-                    tried = "; ".join(f"{t['candidate']} ({t['stage']}: {t['reason']})"
+                    tried = "; ".join(f"{t['candidate']} ({t['stage']}: {_first_clause(t['reason'])})"
                                       for t in result.candidates["tried"])
                     raise StageFailed(exc.stage, f"all {candidates} candidates failed, in ranking order: {tried}; "
                                       f"the out dir holds candidate {i}'s contracts", out) from exc
@@ -506,6 +515,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         if len(result.candidates["tried"]):
             say(f"  candidate {result.candidates['used']} of {candidates} used after "
                 + ", ".join(f"{t['candidate']} ({t['stage']})" for t in result.candidates["tried"]) + " failed")
+    if port:
+        stage("stream", do_stream)
     say(f"  total     {result.total_s:6.2f} s")
     return result
 

@@ -66,7 +66,8 @@ def test_run_takes_the_next_candidate_when_the_first_fails_the_check(tmp_path, p
     assert len(calls) == 3
     assert res.candidates["used"] == second and res.candidates["order"] == [first, second]
     assert [t["candidate"] for t in res.candidates["tried"]] == [first]
-    assert res.candidates["tried"][0]["stage"] == "check" and "forced by the test (2)" in res.candidates["tried"][0]["reason"]
+    tried = res.candidates["tried"][0]
+    assert tried["stage"] == "check" and tried["reason"].endswith("forced by the test (2)")   # the static plan's
     assert [s.name for s in res.stages] == ["generate", "cleanup", "retarget", "check", "retarget", "check",
                                             "retarget", "check"]
     text = "\n".join(lines)
@@ -98,7 +99,7 @@ def test_all_candidates_failing_is_one_line_error_and_the_out_dir_holds_the_last
     assert len(err) == 1, err
     order = pipeline.rank_candidates(pool).order
     assert "stage 'check' failed: all 2 candidates failed" in err[0]
-    assert f"{order[0]} (check: balance FAIL (falls" in err[0] and f"candidate {order[1]}'s contracts" in err[0]
+    assert f"{order[0]} (check: falls at t=0.50 s)" in err[0] and f"candidate {order[1]}'s contracts" in err[0]
     report = _contracts_agree(out, pool[order[1]].n_frames)
     assert report["passed"] is False and report["extra"]["candidate"]["index"] == order[1]
     assert not (out / "stream_log.jsonl").exists()
