@@ -151,11 +151,11 @@ def candidate_match(text: str, motions: list, checkpoint: str | Path | None = No
 
 
 # Added to the balance score of a candidate with a flight: a frame where both toes are above the robot's
-# contact height after the foot cleanup (``flight_frames``).  A robot cannot fly, and the retargeter plants
-# no sole there, so such a candidate is ranked after every flight-free balanced one whatever its text match
-# (more than ``BALANCE_SLACK_M``), and before every short one (less than 1): on the walk-and-wave prompt at
-# 5 s, seeds 1 and 5 kept a candidate with a 3-4 frame flight that failed the balance check (docs/results.md,
-# session 5); a pool where every candidate flies keeps its order.
+# contact height after the foot cleanup (``flight_frames``).  A robot played open loop cannot leave the
+# ground (the retargeter stands a short flight on the lower foot and fails longer ones), so such a candidate
+# ranks after every flight-free balanced one whatever its text match (0.5 > ``BALANCE_SLACK_M``) and before
+# a short one (0.5 < 1); a pool where every candidate flies keeps its order.  Walk-and-wave at 5 s, seeds 0-9:
+# dynamic-gait passes 8 -> 10 of 10, part accuracy of the pick of 4 unchanged (docs/results.md, session 5).
 FLIGHT_COST = 0.5
 
 
