@@ -17,7 +17,8 @@ stage and takes and returns the stage contracts::
 (``parco.cleanup.clean_foot_contacts`` with the robot's contact thresholds; ``clean_feet=False``
 returns the model's raw output; ``cleanup()`` runs that step alone and returns its report).
 ``run()`` chains them, writes every contract into one folder and stops at the first
-failing stage with a ``StageFailed`` error naming the stage.
+failing stage with a ``StageFailed`` error naming the stage (with several candidates, after the
+next ones of the ranking failed too).
 """
 from __future__ import annotations
 
@@ -303,9 +304,12 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
     feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``.
     ``candidates > 1``: the generate stage samples that many in one batch and the cleanup stage
-    keeps the one ``select_candidate`` ranks first with the text match (its raw form is
-    ``motion_raw.npz``); default ``RUN_CANDIDATES`` with the cleanup, 1 without.  ``guidance``: as for
-    ``generate``."""
+    ranks them (``rank_candidates`` with the text match) and keeps the first (its raw form is
+    ``motion_raw.npz``); when it fails ``retarget`` or ``check`` (after the static fallback), the next
+    of that ranking replaces it, files included, until one passes (``StageFailed`` when none does;
+    ``RunResult.candidates`` and ``report.json`` ``extra.candidate`` say which was used and why the
+    others failed; ``force`` keeps the first).  Default ``RUN_CANDIDATES`` with the cleanup, 1 without.
+    ``guidance``: as for ``generate``."""
     if candidates is None:
         candidates = RUN_CANDIDATES if clean_feet else 1
     if not (isinstance(candidates, int) and candidates >= 1):
@@ -537,14 +541,16 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=None, metavar="N",
                    help=f"sample N motions in one batch and keep the best match of the text (corpus evaluator) "
                         f"among those whose pelvis stays within {BALANCE_SLACK_M * 100:.0f} cm of the most balanced "
-                        f"one's distance from the planted feet (parco.pipeline.select_candidate). Default "
+                        f"one's distance from the planted feet, flights ranked last (parco.pipeline.rank_candidates); when it fails "
+                        f"retargeting or the balance check, the next one of that ranking is tried. Default "
                         f"{RUN_CANDIDATES} (1 with --no-foot-cleanup)")
     p.add_argument("--guidance", type=float, default=None, metavar="S",
                    help="classifier-free guidance scale of the text model (1 = off; default: the checkpoint's "
                         "recommended one)")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
-    p.add_argument("--force", action="store_true", help="stream even if the balance check fails (dangerous on hardware)")
+    p.add_argument("--force", action="store_true", help="stream the first candidate even if the balance check fails (no static fallback, no next "
+                        "candidate; dangerous on hardware)")
     return p
 
 
