@@ -541,15 +541,17 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=None, metavar="N",
                    help=f"sample N motions in one batch and keep the best match of the text (corpus evaluator) "
                         f"among those whose pelvis stays within {BALANCE_SLACK_M * 100:.0f} cm of the most balanced "
-                        f"one's distance from the planted feet, flights ranked last (parco.pipeline.rank_candidates); when it fails "
-                        f"retargeting or the balance check, the next one of that ranking is tried. Default "
+                        f"one's distance from the planted feet, flights ranked last (parco.pipeline.rank_candidates); "
+                        f"when it fails retargeting or the balance check, the next one of that ranking is tried. "
+                        f"Default "
                         f"{RUN_CANDIDATES} (1 with --no-foot-cleanup)")
     p.add_argument("--guidance", type=float, default=None, metavar="S",
                    help="classifier-free guidance scale of the text model (1 = off; default: the checkpoint's "
                         "recommended one)")
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
-    p.add_argument("--force", action="store_true", help="stream the first candidate even if the balance check fails (no static fallback, no next "
+    p.add_argument("--force", action="store_true",
+                   help="stream the first candidate even if the balance check fails (no static fallback, no next "
                         "candidate; dangerous on hardware)")
     return p
 

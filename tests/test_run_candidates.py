@@ -14,7 +14,6 @@ from parco import pipeline
 from parco.motion import HumanMotion
 from retarget.synthetic import synthetic_clip
 from retarget.trajectory import JointTrajectory
-from sim.report import BalanceReport
 
 FPS = 20.0
 TEXT = "a person walks forward"
@@ -40,7 +39,8 @@ def _failing_checks(monkeypatch, fail):
         rep = real(traj, robot, settings=settings)
         calls.append(traj.n_frames)
         if fail(len(calls) - 1):
-            return dataclasses.replace(rep, passed=False, reason=f"falls at t=0.50 s: forced by the test ({len(calls)})")
+            why = f"falls at t=0.50 s: forced by the test ({len(calls)})"
+            return dataclasses.replace(rep, passed=False, reason=why)
         return rep
 
     monkeypatch.setattr(pipeline, "check", check)
