@@ -5,8 +5,9 @@ and prints one row per run (the stage it stopped at and why, the balance mode's 
 retime factor), then per-stage medians and the whole wall time.  A run whose dynamic-gait plan
 fails the check re-plans once with the static gait (``parco.pipeline.needs_static_fallback``);
 its retarget and check times are the sums of both tries; so are those of a run whose candidate fails
-and the next one of the ranking is tried (column "cand": the candidate used, "+N": after N failed).  ``--configs default,clean1,raw`` runs every seed in each configuration side by
-side (the default; the foot cleanup with a single sample; no foot cleanup).
+and the next one of the ranking is tried (column "cand": the candidate used, "+N": after N failed).
+``--configs default,clean1,raw`` runs every seed in each configuration side by side (the default; the
+foot cleanup with a single sample; no foot cleanup).
 
     python benchmarks/e2e.py [--seeds 0-4] [--length 5 | --length model] [--text "..."]
                              [--stream virtual|none] [--configs default,clean1,raw]
