@@ -23,7 +23,7 @@ Left/right: MiniLM maps "waves with the right hand" and "... left hand" to cosin
   arm, right leg, left leg, right other, left other], each 0/1 ("right"/"left" followed
   within four words by an arm word such as hand, arm, wrist, or a leg word such as leg,
   foot, knee; otherwise "other", e.g. "turns left").
-* ``side="slots"`` (the embedded default): additionally six *slot* embeddings, one per
+* ``side="slots"`` (the embedded default, with ``phases=3`` below): additionally six *slot* embeddings, one per
   side group in the same order. The prompt is cut into clauses (at commas, "while",
   "and", "then", "after that", ...); each clause that names a side is embedded with
   its side words removed and added to that side's slot (mean over clauses). A
@@ -37,7 +37,7 @@ transformer's condition projection can keep the sides apart.
 
 Order in time: ``phases=K`` (spec key ``"phases"``, absent = 0) appends K *phase slots*.
 The prompt is cut into temporal phases at "then", "and then", "after that", "afterwards",
-"next", "finally", "." and ";" (``phase_texts``); phase k (k < K) is embedded whole in
+"next" (not "next to"), "finally", ";" and a sentence-ending "." (``phase_texts``); phase k (k < K) is embedded whole in
 slot k, and phases past the K-th are averaged into the last slot; missing phases leave
 zeros. "walks forward while waving, then turns left" thus carries "walks forward while
 waving" in slot 0 and "turns left" in slot 1, which a single mean-pooled sentence
@@ -57,7 +57,7 @@ import numpy as np
 from parco.errors import ParcoError
 
 SIDE_DIM = 6
-MAX_PHASES = 8
+MAX_PHASES = 8  # a sanity bound on the spec value: each slot adds base_dim condition values
 _ARM_WORDS = {"hand", "hands", "arm", "arms", "wrist", "wrists", "elbow", "elbows", "shoulder", "shoulders",
               "fist", "fists", "palm", "palms", "finger", "fingers", "forearm"}
 _LEG_WORDS = {"leg", "legs", "foot", "feet", "knee", "knees", "ankle", "ankles", "toe", "toes", "heel", "heels",
@@ -115,12 +115,15 @@ def side_clauses(text: str) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-_PHASE = re.compile(r"\b(?:and then|then|after that|afterwards|next|finally)\b|[.;]")
+# phase boundaries: sequencing words (with a leading "and" or comma), ";" and a "." that ends a sentence
+# ("1.5 m" and "next to" are no boundaries)
+_PHASE = re.compile(r"(?:\band\s+|,\s*)?\b(?:and then|then|after that|afterwards|finally)\b|\bnext\b(?!\s+to\b)"
+                    r"|;|\.(?!\d)")
 
 
 def phase_texts(text: str) -> list[str]:
     """The temporal phases of ``text`` in order ("X, then Y and then Z" -> [X, Y, Z]), empty ones dropped."""
-    return [p for p in (" ".join(part.replace(",", " ").split()) for part in _PHASE.split(text.lower()))
+    return [p for p in (" ".join(part.replace(",", " ").split()).strip(" :-") for part in _PHASE.split(text.lower()))
             if _WORD.search(p)]
 
 
@@ -138,7 +141,7 @@ def _phase_slots(emb, texts: list[str], phases: int, embed):
         rest = ps[phases - 1:]
         if rest:
             slots[b, phases - 1] = torch.stack([table[p] for p in rest]).mean(0)
-    return slots.reshape(len(texts), -1)
+    return slots.reshape(len(texts), phases * emb.shape[1])
 
 
 def _with_side(emb, texts: list[str], side, embed, phases: int = 0):
@@ -164,7 +167,7 @@ def _with_side(emb, texts: list[str], side, embed, phases: int = 0):
                     slots[b, k] += table[clause]
                     count[k] += 1
             slots[b] /= torch.from_numpy(np.maximum(count, 1.0))[:, None]
-        parts.append(slots.reshape(len(texts), -1))
+        parts.append(slots.reshape(len(texts), SIDE_DIM * emb.shape[1]))
     return torch.cat(parts, dim=1)
 
 
@@ -177,9 +180,9 @@ def side_dim(side, base_dim: int, phases: int = 0) -> int:
 
 
 def _phase_count(phases) -> int:
-    if isinstance(phases, bool) or not isinstance(phases, int) or not 0 <= phases <= MAX_PHASES:
+    if isinstance(phases, (bool, np.bool_)) or not isinstance(phases, (int, np.integer)) or not 0 <= phases <= MAX_PHASES:
         raise TextEncoderError(f"phase slots {phases!r} unusable; expected an integer 0..{MAX_PHASES}")
-    return phases
+    return int(phases)
 
 
 def _spec(kind: str, side, phases: int) -> dict:

@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 
 from parco.errors import ParcoError
+from parco.text import MAX_PHASES
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -73,7 +74,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--side", default="slots", type=lambda v: {"none": False, "keywords": True}.get(v, v),
                      choices=(False, True, "slots"), metavar="{none,keywords,slots}",
                      help="left/right conditioning: none, 6 keyword values, or keyword values + side slots")
-    t2m.add_argument("--phases", type=int, default=0, metavar="K",
+    t2m.add_argument("--phases", type=int, default=0, metavar="K", choices=range(MAX_PHASES + 1),
                      help="K phase slots: the prompt's first K temporal phases (split at 'then', 'after that', "
                           "...) embedded separately (parco.text); 0 = off")
     t2m.add_argument("--text-cache", default=None, help="caption-condition cache file (default OUT/text_features.pt)")
@@ -81,7 +82,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--no-fuse", dest="fuse", action="store_false", help="coordination off (ablation)")
     t2m.add_argument("--init", default=None, help="start from this checkpoint's transformer weights "
                                                   "(fine-tuning: same model config, fresh optimiser; a checkpoint "
-                                                  "with fewer --phases is widened, new inputs weighted 0)")
+                                                  "without phase slots is widened to --phases K, new inputs "
+                                                  "weighted 0)")
     t2m.add_argument("--cond-drop", type=float, default=0.0,
                      help="probability of training a sample on the null (all-zero) condition, for "
                           "classifier-free guidance at sampling time (official: 0)")

@@ -173,9 +173,10 @@ def validate(model, items: Items, feats: torch.Tensor, vocab: Vocab, cfg: T2MTra
 def init_transformer(path: str, model, spec: dict) -> None:
     """Copy the transformer weights of checkpoint ``path`` into ``model`` (same config, strict).
 
-    One widening is allowed: a source trained with fewer phase slots (text spec otherwise equal) has a
+    One widening is allowed: a source trained without phase slots (text spec otherwise equal) has a
     condition that is a prefix of the new one, so its condition projections are copied into the first
-    columns and the new columns start at zero: the fine-tune starts from the source's exact outputs."""
+    columns and the new columns start at zero: the fine-tune starts from the source's exact outputs. (A
+    source with K > 0 slots is no prefix: its last slot averages the later phases.)"""
     from dataclasses import replace
 
     from parco.errors import ContractError
@@ -185,7 +186,7 @@ def init_transformer(path: str, model, spec: dict) -> None:
     src_spec = dict(source.text_encoder or {})
     state = source.transformer.state_dict()
     src_phases, new_phases = src_spec.pop("phases", 0), spec.get("phases", 0)
-    widen = (src_phases < new_phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
+    widen = (src_phases == 0 < new_phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
              and source.transformer.cfg == replace(model.cfg, cond_dim=source.transformer.cfg.cond_dim))
     if widen:
         width = source.transformer.cfg.cond_dim
@@ -195,6 +196,10 @@ def init_transformer(path: str, model, spec: dict) -> None:
         for name, w in model.state_dict().items():
             if name.endswith("cond_emb.weight"):
                 state[name] = torch.cat([state[name], w.new_zeros(w.shape[0], w.shape[1] - width)], dim=1)
+    elif dict(source.text_encoder or {}) != spec:
+        raise ContractError(path, f"--init checkpoint's text encoder is {source.text_encoder}, this run's {spec}; "
+                                  "pass its --text-encoder/--side/--phases (or --phases K from a checkpoint without "
+                                  "phase slots)")
     elif source.transformer.cfg != model.cfg:
         diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.transformer.cfg, k, None) != v)
         raise ContractError(path, f"--init checkpoint's transformer config differs in {', '.join(diff)}; "

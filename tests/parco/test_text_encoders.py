@@ -115,6 +115,10 @@ def test_slot_condition_swaps_exactly_under_left_right_exchange(minilm):
      ["someone jumps and waves", "kicks", "sits down", "bows"]),
     ("a person waves the left hand", ["a person waves the left hand"]),
     ("Then.", []),
+    ("a person stands next to a chair and waves", ["a person stands next to a chair and waves"]),
+    ("walks 1.5 meters forward", ["walks 1.5 meters forward"]),
+    ("walks, and after that, sits", ["walks", "sits"]),
+    ("walks. Then: sits", ["walks", "sits"]),
 ])
 def test_phase_texts_golden(text, expected):
     assert phase_texts(text) == expected
@@ -138,6 +142,7 @@ def test_phase_slots_hold_each_phase_in_order(minilm):
     assert "phases" not in MiniLMEncoder(side="slots").spec  # older specs (and caches keyed by them) unchanged
     with pytest.raises(TextEncoderError, match="phase slots"):
         MiniLMEncoder(phases=-1)
+    assert enc.encode([]).shape == (0, enc.dim)
 
 
 def _tiny_clip_dir(path):

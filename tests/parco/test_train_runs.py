@@ -114,8 +114,10 @@ def test_t2m_fine_tune_widens_a_checkpoint_to_phase_slots(trained):
     assert bundle.text_encoder == load_bundle(source / "last").text_encoder | {"phases": 2}
     assert bundle.transformer.cfg.cond_dim == load_bundle(source / "last").transformer.cfg.cond_dim + 2 * 384
     back = _t2m_cfg(root, data, "ph_back", 10)
-    with pytest.raises(ContractError, match="cond_dim"):
+    with pytest.raises(ContractError, match="text encoder .*--phases"):
         train_t2m(T2MTrainConfig(**{**back.__dict__, "init": str(tuned / "last")}))
+    with pytest.raises(ContractError, match="text encoder"):   # 2 -> 3 slots is no prefix (the last slot averages)
+        train_t2m(T2MTrainConfig(**{**back.__dict__, "init": str(tuned / "last"), "phases": 3}))
 
 
 def test_resume_drops_log_rows_written_after_the_saved_state(trained):
