@@ -156,7 +156,8 @@ def candidate_match(text: str, motions: list, checkpoint: str | Path | None = No
 # ground (the retargeter stands a short flight on the lower foot and fails longer ones), so such a candidate
 # ranks after every flight-free balanced one whatever its text match (0.5 > ``BALANCE_SLACK_M``) and before
 # a short one (0.5 < 1); a pool where every candidate flies keeps its order.  Walk-and-wave at 5 s, seeds 0-9:
-# dynamic-gait passes 8 -> 10 of 10, part accuracy of the pick of 4 unchanged (docs/results.md, session 5).
+# dynamic-gait passes 8 -> 10 of 10 on the model of commit 7b2f699, part accuracy of the pick of 4 unchanged
+# (docs/results.md, "parco run: the next candidate on a failed check (session 5)").
 FLIGHT_COST = 0.5
 
 
@@ -286,7 +287,7 @@ ATTEMPT_FILES = ("trajectory", "report", "html", "video")
 def _first_clause(reason: str, limit: int = 90) -> str:
     """The head of a failure reason for a one-line summary ("cop_on_edge at t=4.73 s: contact CoP ..." ->
     "cop_on_edge at t=4.73 s"); the full reason stays in ``RunResult.candidates`` and ``report.json``."""
-    head = reason.split(": ")[0]
+    head = (reason.splitlines() or [""])[0].split(": ")[0]
     return head if len(head) <= limit else head[:limit - 3] + "..."
 
 
@@ -389,7 +390,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
             path = use_candidate(i, rep)
             match = match_list()
             pick = (f"candidate {i} of {candidates}, {cleaned.n_frames} frames ({cleaned.duration_s:.1f} s) "
-                    "(support distance " + " / ".join(f"{x:.3f}" for x in r.scores) + " m"
+                    "(support distance " + " / ".join(f"{rep.support_distance_m:.3f}" for _, rep in r.cleaned) + " m"
                     + (", text match " + " / ".join(f"{x:.3f}" for x in match) if match else "")
                     + (", flight frames " + " / ".join(map(str, r.flights)) if any(r.flights) else "")
                     + "; order " + ",".join(map(str, r.order)) + "); ")
@@ -436,6 +437,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         return traj, ", ".join(parts) + f" -> {path}", True
 
     def do_check():
+        plan["report"] = None
         report = check(traj, robot_spec)
         summ = plan.get("summary", {})
         extra = {**report.extra, "retarget": plan_record(summ, plan["fallback_from"])}
@@ -507,6 +509,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
                 traj, report = attempt()
                 break
             except StageFailed as exc:
+                if force:       # --force keeps the first candidate: no next one after any failure
+                    raise
                 checked = exc.stage == "check" and plan.get("report") is not None
                 why = plan["report"].reason if checked else exc.message
                 result.candidates["tried"].append({"candidate": i, "stage": exc.stage, "reason": why})

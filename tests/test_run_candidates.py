@@ -136,6 +136,21 @@ def test_force_keeps_the_first_candidate(tmp_path, pool, monkeypatch):
     assert len(calls) == 1 and res.candidates["used"] == res.candidates["order"][0] and res.candidates["tried"] == []
 
 
+def test_force_tries_no_next_candidate_after_a_retarget_failure(tmp_path, pool, monkeypatch):
+    from retarget.errors import RetargetError
+
+    n = []
+
+    def retarget(motion, *a, **k):
+        n.append(motion.n_frames)
+        raise RetargetError("the IK diverged: forced by the test")
+
+    monkeypatch.setattr(pipeline, "retarget", retarget)
+    with pytest.raises(pipeline.StageFailed) as info:
+        pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=None, candidates=2, force=True)
+    assert info.value.stage == "retarget" and len(n) == 1 and "all 2 candidates" not in str(info.value)
+
+
 def test_candidate_order_ranks_every_candidate_and_starts_with_the_pick():
     scores = [0.10, 0.11, 0.10 + pipeline.BALANCE_SLACK_M + 0.01, 1.05]
     match = [0.2, 0.5, 0.9, 0.1]
