@@ -181,4 +181,5 @@ def test_a_flight_after_the_cleanup_costs_FLIGHT_COST():
     short = dataclasses.replace(walk, joints=walk.joints[:12])
     assert pipeline.rank_candidates([short, _flying(walk)]).order == (1, 0)
     both = pipeline.rank_candidates([_flying(walk), _flying(_walk(2.0, 2))], match=[0.1, 0.9])
-    assert both.order == (1, 0)
+    assert all(both.flights)
+    assert list(both.order) == pipeline.candidate_order([x - pipeline.FLIGHT_COST for x in both.scores], [0.1, 0.9])

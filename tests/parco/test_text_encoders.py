@@ -168,8 +168,13 @@ def _tiny_clip_dir(path):
 
 
 def test_clip_encoder_loads_a_local_hf_directory(tmp_path):
-    enc = CLIPTextEncoder(_tiny_clip_dir(tmp_path / "clip"), side=True)
+    clip = _tiny_clip_dir(tmp_path / "clip")
+    enc = CLIPTextEncoder(clip, side=True)
     out = enc.encode(["a person waves with the right hand", "a person waves with the left hand"])
     assert out.shape == (2, 512 + SIDE_DIM) and torch.isfinite(out).all()
     assert not torch.allclose(out[0, :512], out[1, :512])  # projected features, not normalised
     assert out[0, 512:].tolist() == [1, 0, 0, 0, 0, 0] and out[1, 512:].tolist() == [0, 1, 0, 0, 0, 0]
+    phased = CLIPTextEncoder(clip, side=True, phases=2)
+    two = phased.encode(["a person waves with the right hand, then jumps"])
+    assert phased.dim == two.shape[1] == 512 + SIDE_DIM + 2 * 512 and phased.spec["phases"] == 2
+    assert torch.allclose(two[0, -512:], phased.embed(["jumps"])[0], atol=1e-5)
