@@ -37,8 +37,9 @@ transformer's condition projection can keep the sides apart.
 
 Order in time: ``phases=K`` (spec key ``"phases"``, absent = 0) appends K *phase slots*.
 The prompt is cut into temporal phases at "then", "and then", "after that", "afterwards",
-"next" (not "next to"), "finally", ";" and a sentence-ending "." (``phase_texts``); phase k (k < K) is embedded whole in
-slot k, and phases past the K-th are averaged into the last slot; missing phases leave
+"next" (not "next to"), "finally", ";" and a sentence-ending "." (``phase_texts``); phase k
+(k < K) is embedded whole in slot k, and phases past the K-th are averaged into the last
+slot; missing phases leave
 zeros. "walks forward while waving, then turns left" thus carries "walks forward while
 waving" in slot 0 and "turns left" in slot 1, which a single mean-pooled sentence
 embedding does not keep apart (measured: held-out part accuracy of two- and three-phase
@@ -180,7 +181,8 @@ def side_dim(side, base_dim: int, phases: int = 0) -> int:
 
 
 def _phase_count(phases) -> int:
-    if isinstance(phases, (bool, np.bool_)) or not isinstance(phases, (int, np.integer)) or not 0 <= phases <= MAX_PHASES:
+    integer = isinstance(phases, (int, np.integer)) and not isinstance(phases, (bool, np.bool_))
+    if not integer or not 0 <= phases <= MAX_PHASES:
         raise TextEncoderError(f"phase slots {phases!r} unusable; expected an integer 0..{MAX_PHASES}")
     return int(phases)
 
