@@ -390,7 +390,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
             path = use_candidate(i, rep)
             match = match_list()
             pick = (f"candidate {i} of {candidates}, {cleaned.n_frames} frames ({cleaned.duration_s:.1f} s) "
-                    "(support distance " + " / ".join(f"{rep.support_distance_m:.3f}" for _, rep in r.cleaned) + " m"
+                    "(support distance " + " / ".join(f"{c.support_distance_m:.3f}" for _, c in r.cleaned) + " m"
                     + (", text match " + " / ".join(f"{x:.3f}" for x in match) if match else "")
                     + (", flight frames " + " / ".join(map(str, r.flights)) if any(r.flights) else "")
                     + "; order " + ",".join(map(str, r.order)) + "); ")

@@ -183,20 +183,17 @@ def init_transformer(path: str, model, spec: dict) -> None:
     from parco.text import side_dim
 
     source = load_bundle(path, need_transformer=True)
-    src_spec = dict(source.text_encoder or {})
-    state = source.transformer.state_dict()
-    src_phases, new_phases = src_spec.pop("phases", 0), spec.get("phases", 0)
-    widen = (src_phases == 0 < new_phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
-             and source.transformer.cfg == replace(model.cfg, cond_dim=source.transformer.cfg.cond_dim))
-    if widen:
-        width = source.transformer.cfg.cond_dim
-        base = (model.cfg.cond_dim - width) // (new_phases - src_phases)  # the sentence embedding's size
-        if side_dim(spec.get("side"), base, src_phases) != width:
+    src_spec, state = dict(source.text_encoder or {}), source.transformer.state_dict()
+    width, phases = source.transformer.cfg.cond_dim, spec.get("phases", 0)
+    if (phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
+            and source.transformer.cfg == replace(model.cfg, cond_dim=width)):
+        base = (model.cfg.cond_dim - width) // phases  # the sentence embedding's size
+        if side_dim(spec.get("side"), base) != width:
             raise ContractError(path, "--init checkpoint's condition is not a prefix of the new one")
         for name, w in model.state_dict().items():
             if name.endswith("cond_emb.weight"):
                 state[name] = torch.cat([state[name], w.new_zeros(w.shape[0], w.shape[1] - width)], dim=1)
-    elif dict(source.text_encoder or {}) != spec:
+    elif src_spec != spec:
         raise ContractError(path, f"--init checkpoint's text encoder is {source.text_encoder}, this run's {spec}; "
                                   "pass its --text-encoder/--side/--phases (or --phases K from a checkpoint without "
                                   "phase slots)")
