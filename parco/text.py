@@ -106,13 +106,39 @@ _CLAUSE = re.compile(r",|;|\.|\bwhile\b|\band then\b|\bthen\b|\band\b|\bafter th
 _SIDE_WORD = re.compile(r"\b(right|left)\b", re.IGNORECASE)
 
 
-def side_clauses(text: str) -> list[tuple[str, np.ndarray]]:
-    """Clauses of ``text`` that name a side: (clause without its side words, (6,) slot mask)."""
+def side_clauses(text: str, bilateral: bool = False) -> list[tuple[str, np.ndarray]]:
+    """Clauses of ``text`` that name a side: (clause without its side words, (6,) slot mask).
+
+    ``bilateral``: also the clauses that name no side but both limbs of a pair ("raises both arms",
+    "swings his arms", "claps"), routed to both slots of that pair (``bilateral_mask``)."""
     out = []
     for clause in _CLAUSE.split(text.lower()):
         mask = side_features(clause)
+        if not mask.any() and bilateral:
+            mask = bilateral_mask(clause)
         if mask.any():
             out.append((" ".join(_SIDE_WORD.sub(" ", clause).split()), mask))
+    return out
+
+
+_PLURAL_ARM = {"hands", "arms", "wrists", "elbows", "shoulders", "fists", "palms", "forearms"}
+_PLURAL_LEG = {"legs", "feet", "knees", "ankles", "heels", "thighs", "shins"}
+_BOTH_ARM_VERBS = {"clap", "claps", "clapping", "clapped"}  # done with both hands whatever the wording
+
+
+def bilateral_mask(clause: str) -> np.ndarray:
+    """(6,) slot mask of a clause that names no side: both arm slots when it says "both" before an arm
+    word, a plural arm word ("his hands") or a clapping verb; both leg slots likewise for legs."""
+    words = _WORD.findall(clause.lower())
+    out = np.zeros(SIDE_DIM, dtype=np.float32)
+    if "right" in words or "left" in words:
+        return out
+    for i, w in enumerate(words):
+        near = words[i + 1:i + 5] if w == "both" else ()
+        if w in _PLURAL_ARM or w in _BOTH_ARM_VERBS or any(n in _ARM_WORDS for n in near):
+            out[0:2] = 1.0
+        if w in _PLURAL_LEG or any(n in _LEG_WORDS for n in near):
+            out[2:4] = 1.0
     return out
 
 
@@ -145,19 +171,20 @@ def _phase_slots(emb, texts: list[str], phases: int, embed):
     return slots.reshape(len(texts), phases * emb.shape[1])
 
 
-def _with_side(emb, texts: list[str], side, embed, phases: int = 0):
-    """Append the side values (and, for ``side == "slots"``, the slot embeddings), then ``phases``
-    phase slots, to ``emb``."""
+def _with_side(emb, texts: list[str], side, embed, phases: int = 0, bilateral: bool = False):
+    """Append the side values (and, for ``side == "slots"``, the slot embeddings, with the two-sided
+    clauses when ``bilateral``), then ``phases`` phase slots, to ``emb``."""
     import torch
 
     if phases:
-        return torch.cat([_with_side(emb, texts, side, embed), _phase_slots(emb, texts, phases, embed)], dim=1)
+        return torch.cat([_with_side(emb, texts, side, embed, bilateral=bilateral),
+                          _phase_slots(emb, texts, phases, embed)], dim=1)
     if not side:
         return emb
     feats = torch.from_numpy(np.stack([side_features(t) for t in texts])) if texts else torch.zeros(0, SIDE_DIM)
     parts = [emb, feats.to(emb.dtype)]
     if side == "slots":
-        clauses = [side_clauses(t) for t in texts]
+        clauses = [side_clauses(t, bilateral) for t in texts]
         unique = sorted({c for cl in clauses for c, _ in cl})
         table = dict(zip(unique, embed(unique))) if unique else {}
         slots = torch.zeros(len(texts), SIDE_DIM, emb.shape[1], dtype=emb.dtype)
@@ -187,9 +214,19 @@ def _phase_count(phases) -> int:
     return int(phases)
 
 
-def _spec(kind: str, side, phases: int) -> dict:
-    """The encoder's JSON spec; ``phases`` is written only when used, so older specs stay valid."""
-    return {"kind": kind, "side": side} | ({"phases": phases} if phases else {})
+def _spec(kind: str, side, phases: int, bilateral: bool = False) -> dict:
+    """The encoder's JSON spec; ``phases`` and ``bilateral`` are written only when used, so older specs
+    stay valid."""
+    return {"kind": kind, "side": side} | ({"phases": phases} if phases else {}) | \
+        ({"bilateral": True} if bilateral else {})
+
+
+def _bilateral(flag, side) -> bool:
+    if not isinstance(flag, (bool, np.bool_)):
+        raise TextEncoderError(f"bilateral {flag!r} unusable; expected true or false")
+    if flag and side != "slots":
+        raise TextEncoderError("bilateral clauses fill the side slots; they need side 'slots'")
+    return bool(flag)
 
 
 def _side_mode(side):
@@ -203,13 +240,14 @@ class MiniLMEncoder:
 
     base_dim = 384
 
-    def __init__(self, side=True, backend: str = "torch", max_tokens: int = 256, phases: int = 0):
+    def __init__(self, side=True, backend: str = "torch", max_tokens: int = 256, phases: int = 0,
+                 bilateral: bool = False):
         if backend not in ("torch", "sentence-transformers"):
             raise TextEncoderError(f"MiniLM backend {backend!r} unknown; expected 'torch' or 'sentence-transformers'")
         self.side, self.backend, self.max_tokens = _side_mode(side), backend, int(max_tokens)
-        self.phases = _phase_count(phases)
+        self.phases, self.bilateral = _phase_count(phases), _bilateral(bilateral, self.side)
         self.dim = side_dim(self.side, self.base_dim, self.phases)
-        self.spec = _spec("minilm", self.side, self.phases)
+        self.spec = _spec("minilm", self.side, self.phases, self.bilateral)
         self._model = None
 
     @staticmethod
@@ -255,7 +293,7 @@ class MiniLMEncoder:
 
     def encode(self, texts: list[str]):
         texts = list(texts)
-        return _with_side(self.embed(texts), texts, self.side, self.embed, self.phases)
+        return _with_side(self.embed(texts), texts, self.side, self.embed, self.phases, self.bilateral)
 
 
 class CLIPTextEncoder:
@@ -263,12 +301,14 @@ class CLIPTextEncoder:
 
     required = ("config.json", "vocab.json", "merges.txt")
 
-    def __init__(self, model_dir: str | os.PathLike | None = None, side=False, phases: int = 0):
+    def __init__(self, model_dir: str | os.PathLike | None = None, side=False, phases: int = 0,
+                 bilateral: bool = False):
         env = os.environ.get("PARCO_CLIP_DIR")
         self.model_dir = Path(model_dir or env or Path.home() / ".cache" / "parco" / "clip-vit-base-patch32")
         self.side, self.phases = _side_mode(side), _phase_count(phases)
+        self.bilateral = _bilateral(bilateral, self.side)
         self.dim = side_dim(self.side, 512, self.phases)
-        self.spec = _spec("clip", self.side, self.phases)
+        self.spec = _spec("clip", self.side, self.phases, self.bilateral)
         self._model = self._tok = None
 
     def _check(self) -> None:
@@ -306,7 +346,7 @@ class CLIPTextEncoder:
 
     def encode(self, texts: list[str]):
         texts = list(texts)
-        return _with_side(self.embed(texts), texts, self.side, self.embed, self.phases)
+        return _with_side(self.embed(texts), texts, self.side, self.embed, self.phases, self.bilateral)
 
 
 class PrecomputedEncoder:
@@ -333,8 +373,10 @@ def build_text_encoder(spec: dict, clip_dir: str | os.PathLike | None = None) ->
     """Rebuild the encoder a checkpoint was trained with from its ``spec``."""
     kind = spec.get("kind", "minilm")
     if kind == "minilm":
-        return MiniLMEncoder(side=spec.get("side", True), phases=spec.get("phases", 0))
+        return MiniLMEncoder(side=spec.get("side", True), phases=spec.get("phases", 0),
+                             bilateral=spec.get("bilateral", False))
     if kind == "clip":
-        return CLIPTextEncoder(clip_dir, side=spec.get("side", False), phases=spec.get("phases", 0))
+        return CLIPTextEncoder(clip_dir, side=spec.get("side", False), phases=spec.get("phases", 0),
+                               bilateral=spec.get("bilateral", False))
     raise TextEncoderError(f"text encoder kind {kind!r} unknown; expected 'minilm' or 'clip' "
                            "(or pass --text-feature FEAT.npy)")

@@ -77,6 +77,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--phases", type=int, default=0, metavar="K", choices=range(MAX_PHASES + 1),
                      help="K phase slots: the prompt's first K temporal phases (split at 'then', 'after that', "
                           "...) embedded separately (parco.text); 0 = off")
+    t2m.add_argument("--bilateral", action="store_true",
+                     help="side slots also take clauses naming both arms or both legs ('raises both arms', "
+                          "'claps'), in both slots of the pair (parco.text; needs --side slots)")
     t2m.add_argument("--text-cache", default=None, help="caption-condition cache file (default OUT/text_features.pt)")
     t2m.add_argument("--clip-dir", default=None, help="local HF CLIP ViT-B/32 directory (for --text-encoder clip)")
     t2m.add_argument("--no-fuse", dest="fuse", action="store_false", help="coordination off (ablation)")

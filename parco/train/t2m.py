@@ -45,6 +45,7 @@ class T2MTrainConfig:
     text_encoder: str = "minilm"   # "minilm" (384 + 6 side values) or "clip" (512, local dir)
     side: bool | str = "slots"     # left/right conditioning (parco.text): False, True (6 values) or "slots"
     phases: int = 0                # phase slots (parco.text): the first K temporal phases embedded apart
+    bilateral: bool = False        # side slots also take two-sided clauses ("raises both arms"; parco.text)
     text_cache: str | None = None  # per-caption condition cache (default OUT/text_features.pt)
     clip_dir: str | None = None
     fuse: bool = True              # coordination on/off (ablation)
@@ -176,7 +177,8 @@ def init_transformer(path: str, model, spec: dict) -> None:
     One widening is allowed: a source trained without phase slots (text spec otherwise equal) has a
     condition that is a prefix of the new one, so its condition projections are copied into the first
     columns and the new columns start at zero: the fine-tune starts from the source's exact outputs. (A
-    source with K > 0 slots is no prefix: its last slot averages the later phases.)"""
+    source with K > 0 slots is no prefix: its last slot averages the later phases.) ``bilateral`` may
+    differ: it changes what the side slots hold, not where the condition's values are."""
     from dataclasses import replace
 
     from parco.errors import ContractError
@@ -184,6 +186,9 @@ def init_transformer(path: str, model, spec: dict) -> None:
 
     source = load_bundle(path, need_transformer=True)
     src_spec, state = dict(source.text_encoder or {}), source.transformer.state_dict()
+    if src_spec.get("side") == "slots" and spec.get("side") == "slots":  # same layout either way
+        src_spec = {k: v for k, v in src_spec.items() if k != "bilateral"} | \
+            ({"bilateral": True} if spec.get("bilateral") else {})
     width, phases = source.transformer.cfg.cond_dim, spec.get("phases", 0)
     if (phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
             and source.transformer.cfg == replace(model.cfg, cond_dim=width)):
@@ -196,7 +201,7 @@ def init_transformer(path: str, model, spec: dict) -> None:
     elif src_spec != spec:
         raise ContractError(path, f"--init checkpoint's text encoder is {source.text_encoder}, this run's {spec}; "
                                   "pass its --text-encoder/--side/--phases (or --phases K from a checkpoint without "
-                                  "phase slots)")
+                                  "phase slots; --bilateral may differ)")
     elif source.transformer.cfg != model.cfg:
         diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.transformer.cfg, k, None) != v)
         raise ContractError(path, f"--init checkpoint's transformer config differs in {', '.join(diff)}; "
@@ -212,8 +217,8 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     dist = loop.Dist.setup(cfg.device, cfg.threads)
     run = RunDir(cfg.out, "t2m", cfg, is_main=dist.is_main)
     bundle = load_bundle(cfg.vq, with_transformer=False)
-    encoder = build_text_encoder({"kind": cfg.text_encoder, "side": cfg.side, "phases": cfg.phases},
-                                 clip_dir=cfg.clip_dir)
+    encoder = build_text_encoder({"kind": cfg.text_encoder, "side": cfg.side, "phases": cfg.phases,
+                                  "bilateral": cfg.bilateral}, clip_dir=cfg.clip_dir)
     spec = encoder.spec
     captions: dict[str, int] = {}
     train = build_items(tokens_path(cfg.tokens, "train"), cfg.data, "train", captions)

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from parco.text import (SIDE_DIM, CLIPTextEncoder, MiniLMEncoder, PrecomputedEncoder, TextEncoder,
-                        TextEncoderError, build_text_encoder, phase_texts, side_clauses, side_features)
+                        TextEncoderError, bilateral_mask, build_text_encoder, phase_texts, side_clauses,
+                        side_features)
 
 PROMPTS = ["a person waves with the right hand", "a person waves with the left hand",
            "someone walks forward and then turns left", "", "Ünïcode: 人が歩く — kicks with the right leg"]
@@ -93,6 +94,54 @@ def test_side_clauses_strip_side_words_and_route_to_slots():
                    ("reaching forward with his hand", [0, 1, 0, 0, 0, 0]),
                    ("turns", [0, 0, 0, 0, 0, 1])]
     assert side_clauses("a man jumps twice") == []
+
+
+@pytest.mark.parametrize("clause, expected", [
+    ("raises both arms", [1, 1, 0, 0, 0, 0]),
+    ("waves with both hands", [1, 1, 0, 0, 0, 0]),
+    ("swings his arms forward and back", [1, 1, 0, 0, 0, 0]),
+    ("claps a few times", [1, 1, 0, 0, 0, 0]),
+    ("jumps with both feet", [0, 0, 1, 1, 0, 0]),
+    ("bends his knees", [0, 0, 1, 1, 0, 0]),
+    ("raises the right arm", [0, 0, 0, 0, 0, 0]),   # a side word: the side rule routes it, not this one
+    ("walks forward", [0, 0, 0, 0, 0, 0]),
+    ("both of them walk", [0, 0, 0, 0, 0, 0]),
+    ("waves a hand", [0, 0, 0, 0, 0, 0]),            # one hand, side unknown: no slot
+])
+def test_bilateral_mask_golden(clause, expected):
+    assert bilateral_mask(clause).tolist() == expected
+
+
+def test_bilateral_clauses_fill_both_slots_of_their_pair(minilm):
+    text = "a person touches his head with his right hand, then claps while jumping with both feet"
+    assert [(c, m.tolist()) for c, m in side_clauses(text)] == [("a person touches his head with his hand", [1, 0, 0, 0, 0, 0])]
+    got = [(c, m.tolist()) for c, m in side_clauses(text, bilateral=True)]
+    assert got == [("a person touches his head with his hand", [1, 0, 0, 0, 0, 0]),
+                   ("claps", [1, 1, 0, 0, 0, 0]), ("jumping with both feet", [0, 0, 1, 1, 0, 0])]
+    enc = MiniLMEncoder(side="slots", phases=1, bilateral=True)
+    assert enc.spec == {"kind": "minilm", "side": "slots", "phases": 1, "bilateral": True}
+    assert build_text_encoder(enc.spec).spec == enc.spec and enc.dim == MiniLMEncoder(side="slots", phases=1).dim
+    cond = enc.encode([text])[0]
+    slots = cond[390:390 + 6 * 384].view(6, 384)
+    head, clap, jump = minilm.embed(["a person touches his head with his hand", "claps", "jumping with both feet"])
+    assert torch.allclose(slots[0], (head + clap) / 2, atol=1e-5) and torch.allclose(slots[1], clap, atol=1e-5)
+    assert torch.allclose(slots[2], jump, atol=1e-5) and torch.allclose(slots[3], jump, atol=1e-5)
+    assert slots[4:].abs().max() == 0
+    plain = MiniLMEncoder(side="slots", phases=1)
+    ref = plain.encode([text])[0]
+    assert torch.equal(cond[:390], ref[:390]) and torch.equal(cond[-384:], ref[-384:])
+    a, b = enc.encode([text, _swap(text)])   # left/right exchange still swaps the slots exactly
+    perm = [1, 0, 3, 2, 5, 4]
+    assert torch.allclose(a[390:390 + 6 * 384].view(6, 384)[perm], b[390:390 + 6 * 384].view(6, 384), atol=1e-6)
+
+
+@pytest.mark.parametrize("spec, match", [
+    ({"kind": "minilm", "side": True, "bilateral": True}, "need side 'slots'"),
+    ({"kind": "minilm", "side": "slots", "bilateral": "yes"}, "bilateral 'yes' unusable"),
+])
+def test_bad_bilateral_spec_is_one_clear_error(spec, match):
+    with pytest.raises(TextEncoderError, match=match):
+        build_text_encoder(spec)
 
 
 def test_slot_condition_swaps_exactly_under_left_right_exchange(minilm):

@@ -118,6 +118,9 @@ def test_t2m_fine_tune_widens_a_checkpoint_to_phase_slots(trained):
         train_t2m(T2MTrainConfig(**{**back.__dict__, "init": str(tuned / "last")}))
     with pytest.raises(ContractError, match="text encoder"):   # 2 -> 3 slots is no prefix (the last slot averages)
         train_t2m(T2MTrainConfig(**{**back.__dict__, "init": str(tuned / "last"), "phases": 3}))
+    both = train_t2m(T2MTrainConfig(**{**back.__dict__, "init": str(tuned / "last"), "phases": 2,
+                                       "bilateral": True}))   # same layout: the weights are copied as they are
+    assert load_bundle(both / "last").text_encoder == bundle.text_encoder | {"bilateral": True}
 
 
 def test_resume_drops_log_rows_written_after_the_saved_state(trained):
