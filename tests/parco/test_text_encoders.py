@@ -114,7 +114,8 @@ def test_bilateral_mask_golden(clause, expected):
 
 def test_bilateral_clauses_fill_both_slots_of_their_pair(minilm):
     text = "a person touches his head with his right hand, then claps while jumping with both feet"
-    assert [(c, m.tolist()) for c, m in side_clauses(text)] == [("a person touches his head with his hand", [1, 0, 0, 0, 0, 0])]
+    head_only = [("a person touches his head with his hand", [1, 0, 0, 0, 0, 0])]
+    assert [(c, m.tolist()) for c, m in side_clauses(text)] == head_only
     got = [(c, m.tolist()) for c, m in side_clauses(text, bilateral=True)]
     assert got == [("a person touches his head with his hand", [1, 0, 0, 0, 0, 0]),
                    ("claps", [1, 1, 0, 0, 0, 0]), ("jumping with both feet", [0, 0, 1, 1, 0, 0])]
