@@ -168,6 +168,21 @@ def _read_meta(path: Path) -> dict:
             raise ContractError(path, f"{str(exc)[len(exc.path) + 2:]} (or the older {SCHEMA_V1!r})") from None
 
 
+def _check_text_spec(ckpt: Checkpoint, where: Path) -> None:
+    """The stored text-encoder spec is valid and builds the condition size the transformer takes."""
+    from parco.text import TextEncoderError, spec_dim
+
+    if ckpt.text_encoder is None:
+        return
+    try:
+        dim = spec_dim(ckpt.text_encoder)
+    except TextEncoderError as exc:
+        raise ContractError(where, f"text_encoder {ckpt.text_encoder}: {exc}") from None
+    if dim is not None and dim != ckpt.cond_dim:
+        raise ContractError(where, f"text_encoder {ckpt.text_encoder} builds a {dim}-value condition, the transformer "
+                                   f"takes {ckpt.cond_dim}; fix the spec or the transformer_config")
+
+
 def load_checkpoint(directory: str | Path, *, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Rebuild the models stored in ``directory``; they come back in eval mode."""
     directory = Path(directory)
@@ -186,6 +201,7 @@ def load_checkpoint(directory: str | Path, *, map_location: str | torch.device =
             migrate = lambda state, where: migrate_transformer_v1(state, cfg, where)  # noqa: E731
         _load_state(ckpt.transformer, directory / "transformer.safetensors", migrate)
         ckpt.transformer.to(map_location).eval()
+        _check_text_spec(ckpt, directory / "config.json")
     if "stats.safetensors" in files:
         stats = _read_tensors(directory / "stats.safetensors")
         ckpt.mean, ckpt.std = stats["mean"].numpy(), stats["std"].numpy()

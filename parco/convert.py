@@ -233,13 +233,18 @@ def main(args) -> int:
         raise ParcoError("give --mean and --std together")
     if args.mean is not None:
         mean, std = (np.load(p, allow_pickle=False).astype(np.float32).reshape(-1) for p in (args.mean, args.std))
+    from parco.text import spec_dim
+
+    clip = trans.cfg.cond_dim == spec_dim(CLIP_SPEC)   # else no CLIP model builds its condition
     save_checkpoint(args.out, Checkpoint(dataset=vq.dataset, vqvae=vq, transformer=trans, mean=mean, std=std,
-                                         text_encoder=dict(CLIP_SPEC),
+                                         text_encoder=dict(CLIP_SPEC) if clip else {"kind": "precomputed"},
                                          extra={"source": "official ParCo", "vq": str(args.vq), "trans": str(args.trans)}))
     counts = trans.parameter_counts()
     print(f"wrote {args.out}: dataset {vq.dataset}, transformer {counts['total']:,} values, "
           f"VQ-VAE {vq.parameter_counts()['learnable']:,} learnable"
-          + ("" if mean is not None else "; no --mean/--std given: the checkpoint has no normalisation statistics"))
+          + ("" if mean is not None else "; no --mean/--std given: the checkpoint has no normalisation statistics")
+          + ("" if clip else f"; its condition is {trans.cfg.cond_dim} values, not CLIP's {spec_dim(CLIP_SPEC)}: "
+                             "generate with --text-feature FEAT.npy"))
     return 0
 
 

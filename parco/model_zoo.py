@@ -109,7 +109,9 @@ def check_sampling_arguments(args) -> None:
 
 def check_guidance(guidance: float | None) -> None:
     """One-line ``PromptError`` unless ``guidance`` is None or a finite scale >= 0."""
-    if guidance is not None and not (np.isfinite(guidance) and guidance >= 0):
+    from parco.sampling import guidance_ok  # the sampler owns the rule (torch is loaded to sample anyway)
+
+    if guidance is not None and not guidance_ok(guidance):
         raise PromptError(f"--guidance must be a finite scale >= 0 (1 = off), got {guidance}")
 
 

@@ -369,12 +369,16 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         raw, cleaned = ranking["pool"][i], ranking["r"].cleaned[i][0]
         raw.save(out / "motion_raw.npz")
         result.files["motion_raw"] = out / "motion_raw.npz"
-        path = out / "motion.npz"
-        cleaned.save(path)
-        result.files["motion"] = path
+        path = write_motion(cleaned)
         result.cleanup = rep.to_dict() | {"candidate": i, "candidate_scores": list(ranking["r"].scores),
                                           "candidate_match": match_list(), "candidate_order": list(ranking["r"].order),
                                           "flight_frames": list(ranking["r"].flights)}
+        return path
+
+    def write_motion(cleaned) -> Path:
+        path = out / "motion.npz"
+        cleaned.save(path)
+        result.files["motion"] = path
         return path
 
     def match_list():
@@ -397,10 +401,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
             return cleaned, f"{pick}{rep.summary()} -> {path}", True
         cleaned, rep = cleanup(motion, robot_spec)
         result.cleanup = rep.to_dict()
-        path = out / "motion.npz"
-        cleaned.save(path)
-        result.files["motion"] = path
-        return cleaned, f"{rep.summary()} -> {path}", True
+        return cleaned, f"{rep.summary()} -> {write_motion(cleaned)}", True
 
     plan: dict = {"gait": "dynamic", "fallback_from": None}
 

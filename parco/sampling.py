@@ -605,6 +605,11 @@ def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels
             and all(p.dtype == torch.float32 for p in model.parameters()) and model.cfg.d_model % 2 == 0)
 
 
+def guidance_ok(scale) -> bool:
+    """The one rule for a classifier-free guidance scale: finite and >= 0 (1 = off)."""
+    return isinstance(scale, (int, float)) and math.isfinite(scale) and scale >= 0
+
+
 def _widest_packed_input(model: ParCoTransformer) -> int:
     """The widest input of the matmuls a native plan packs (block and FuseMLP weights; the condition
     projection and the heads stay float32)."""
@@ -627,9 +632,10 @@ def resolve_backend(model: ParCoTransformer, precision: str = "fp32", backend: s
     why = None if kernels is None else kernels.runs(precision)
     if why is not None:     # built, but without this precision's instructions: say so once
         native.warn_once(f"precision {precision}", f"parco: {why}; {precision} sampling uses the torch path")
-    elif precision == "int8" and kernels is not None and _widest_packed_input(model) > native.I8_MAX_K:
+    elif precision == "int8" and kernels is not None and (wide := _widest_packed_input(model)) > native.I8_MAX_K:
         native.warn_once("int8 width", f"parco: native int8 sums hold inputs up to {native.I8_MAX_K} wide, this "
-                                       f"model has {_widest_packed_input(model)}; int8 sampling uses the torch path")
+                                       f"model has {wide}; int8 sampling uses the torch path")
+        return "torch"
     return "native" if _native_fits(model, precision, stacked, kernels) else "torch"
 
 
@@ -723,7 +729,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     (``parco train t2m --cond-drop``); costs twice the rows. Not with ``draft``.
     """
     cfg = model.cfg
-    if not (math.isfinite(guidance) and guidance >= 0) or (guidance != 1.0 and draft is not None):
+    if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
         raise ValueError(f"guidance must be a finite scale >= 0 (1 = off; not with draft), got {guidance!r}")
     if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
         raise ValueError(f"stop must be 'any' or 'mean' (and 'any' with draft), got {stop!r}")

@@ -300,6 +300,7 @@ class CLIPTextEncoder:
     """CLIP ViT-B/32 text tower + projection from a local HF directory (512-d, not normalised)."""
 
     required = ("config.json", "vocab.json", "merges.txt")
+    base_dim = 512
 
     def __init__(self, model_dir: str | os.PathLike | None = None, side=False, phases: int = 0,
                  bilateral: bool = False):
@@ -307,7 +308,7 @@ class CLIPTextEncoder:
         self.model_dir = Path(model_dir or env or Path.home() / ".cache" / "parco" / "clip-vit-base-patch32")
         self.side, self.phases = _side_mode(side), _phase_count(phases)
         self.bilateral = _bilateral(bilateral, self.side)
-        self.dim = side_dim(self.side, 512, self.phases)
+        self.dim = side_dim(self.side, self.base_dim, self.phases)
         self.spec = _spec("clip", self.side, self.phases, self.bilateral)
         self._model = self._tok = None
 
@@ -369,14 +370,32 @@ class PrecomputedEncoder:
         return torch.from_numpy(feats.copy())
 
 
+def spec_dim(spec: dict) -> int | None:
+    """The condition size the encoder of ``spec`` builds (its values checked: ``TextEncoderError``), without
+    loading a model; None for precomputed features (any size)."""
+    if not isinstance(spec, dict):
+        raise TextEncoderError(f"text encoder spec {spec!r} unusable; expected an object like "
+                               '{"kind": "minilm", "side": "slots"}')
+    kind = spec.get("kind", "minilm")
+    if kind == "precomputed":
+        return None
+    if kind not in ("minilm", "clip"):
+        raise TextEncoderError(f"text encoder kind {kind!r} unknown; expected 'minilm' or 'clip' "
+                               "(or pass --text-feature FEAT.npy)")
+    side = _side_mode(spec.get("side", kind == "minilm"))
+    phases = _phase_count(spec.get("phases", 0))
+    _bilateral(spec.get("bilateral", False), side)
+    return side_dim(side, MiniLMEncoder.base_dim if kind == "minilm" else CLIPTextEncoder.base_dim, phases)
+
+
 def build_text_encoder(spec: dict, clip_dir: str | os.PathLike | None = None) -> TextEncoder:
     """Rebuild the encoder a checkpoint was trained with from its ``spec``."""
     kind = spec.get("kind", "minilm")
+    spec_dim(spec)
     if kind == "minilm":
         return MiniLMEncoder(side=spec.get("side", True), phases=spec.get("phases", 0),
                              bilateral=spec.get("bilateral", False))
     if kind == "clip":
         return CLIPTextEncoder(clip_dir, side=spec.get("side", False), phases=spec.get("phases", 0),
                                bilateral=spec.get("bilateral", False))
-    raise TextEncoderError(f"text encoder kind {kind!r} unknown; expected 'minilm' or 'clip' "
-                           "(or pass --text-feature FEAT.npy)")
+    raise TextEncoderError(f"text encoder kind {kind!r} has no model to build; pass --text-feature FEAT.npy")

@@ -59,14 +59,17 @@ def low_foot_support(contact: np.ndarray, height: np.ndarray, height_m: float, f
     faster than the contact speed (0.5-0.9 m/s measured) while the other swings -- not a jump, which
     lifts both feet above the contact height; open-loop servos cannot fly, so that foot stands."""
     max_s = FLIGHT_GROUND_S if max_s is None else max_s
-    flight = ~contact.any(axis=1)
+    return _lower_foot_in_flights(contact, height, fps, lambda a, e, n: n > max_s + 1e-9
+                                  and bool(np.all(height[a:e].min(axis=1) < height_m)))
+
+
+def _lower_foot_in_flights(contact: np.ndarray, height: np.ndarray, fps: float, keep) -> np.ndarray:
+    """(T, 2) mask: in each flight [a, e) of ``contact`` (n s long) with ``keep(a, e, n)``, the foot lower on
+    average over it."""
     out = np.zeros(contact.shape, bool)
-    for a, e, k in _runs(flight.astype(int)):
-        if k != 1 or (e - a) / fps <= max_s + 1e-9:
-            continue
-        h = height[a:e]
-        if np.all(h.min(axis=1) < height_m):
-            out[a:e, int(np.argmin(h.mean(axis=0)))] = True
+    for a, e, k in _runs((~contact.any(axis=1)).astype(int)):
+        if k == 1 and keep(a, e, (e - a) / fps):
+            out[a:e, int(np.argmin(height[a:e].mean(axis=0)))] = True
     return out
 
 
@@ -84,15 +87,9 @@ def hop_support(contact: np.ndarray, height: np.ndarray, fps: float, min_s: floa
     one swings on.  A clip without a step on each foot (a jump) keeps its flights."""
     min_s = FLIGHT_GROUND_S if min_s is None else min_s
     max_s = HOP_MAX_S if max_s is None else max_s
-    out = np.zeros(contact.shape, bool)
     if not steps_on_each_foot(contact):
-        return out
-    flight = ~contact.any(axis=1)
-    for a, e, k in _runs(flight.astype(int)):
-        n = (e - a) / fps
-        if k == 1 and min_s + 1e-9 < n <= max_s + 1e-9:
-            out[a:e, int(np.argmin(height[a:e].mean(axis=0)))] = True
-    return out
+        return np.zeros(contact.shape, bool)
+    return _lower_foot_in_flights(contact, height, fps, lambda a, e, n: min_s + 1e-9 < n <= max_s + 1e-9)
 
 
 def steps_on_each_foot(contact: np.ndarray) -> bool:

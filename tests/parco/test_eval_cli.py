@@ -36,7 +36,7 @@ def world(tmp_path_factory):
             m.quantizer.codebook.normal_()
     trans = ParCoTransformer(TransformerConfig.preset("tiny", cond_dim=8))
     ckpt = save_bundle(tmp / "ckpt", vq=vq.eval(), mean=np.load(root / "Mean.npy"), std=np.load(root / "Std.npy"),
-                       transformer=trans.eval(), text_encoder={"kind": "minilm"})
+                       transformer=trans.eval(), text_encoder={"kind": "precomputed"})  # HashEncoder
     return tmp, root, ckpt
 
 

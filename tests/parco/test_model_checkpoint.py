@@ -73,6 +73,20 @@ def test_vq_only_checkpoint_and_error_messages(tmp_path, models):
 V1_DIR = Path(__file__).parent / "data" / "transformer_v1"
 
 
+@pytest.mark.parametrize("spec, match", [
+    ({"kind": "minilm", "side": True, "phases": "3"}, "phase slots '3' unusable"),
+    ({"kind": "minilm", "side": "slots"}, "builds a 2694-value condition, the transformer takes 390"),
+    ({"kind": "glove"}, "kind 'glove' unknown"),
+    ("minilm", "spec 'minilm' unusable"),
+])
+def test_a_stored_text_spec_that_cannot_build_the_condition_is_refused_at_load(tmp_path, models, spec, match):
+    _, trans = models
+    save_checkpoint(tmp_path / "ck", Checkpoint("humanml3d", transformer=trans, text_encoder=spec))
+    with pytest.raises(ContractError, match=match) as err:
+        load_checkpoint(tmp_path / "ck")
+    assert str(err.value).startswith(str(tmp_path / "ck" / "config.json")) and "\n" not in str(err.value)
+
+
 def test_v1_stacked_checkpoint_migrates_to_identical_tokens_and_logits(tmp_path):
     """``data/transformer_v1`` was written by the stacked-layout code (schema /1, every weight
     with a leading part axis) together with its greedy/categorical tokens and logits."""

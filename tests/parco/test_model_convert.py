@@ -26,7 +26,7 @@ H3D_DIMS = {"Root": 7, "R_Leg": 50, "L_Leg": 50, "Backbone": 60, "R_Arm": 60, "L
 D, LAYERS, HEADS, COND, K, BLOCK = 32, 3, 4, 24, 40, 51
 
 
-def official_transformer_sd(seed: int = 0) -> dict[str, torch.Tensor]:
+def official_transformer_sd(seed: int = 0, cond: int = COND) -> dict[str, torch.Tensor]:
     """Keys and shapes of reference §8.2 (with D/LAYERS/COND/K scaled down), random values."""
     g = torch.Generator().manual_seed(seed)
 
@@ -41,7 +41,7 @@ def official_transformer_sd(seed: int = 0) -> dict[str, torch.Tensor]:
     sd = {}
     for p in PARTS:
         sd[f"{p}_tok_emb.weight"] = w(K + 3, D)
-        sd[f"{p}_cond_emb.weight"], sd[f"{p}_cond_emb.bias"] = w(D, COND), w(D)
+        sd[f"{p}_cond_emb.weight"], sd[f"{p}_cond_emb.bias"] = w(D, cond), w(D)
         sd[f"{p}_pos_embed.embed"] = pe[:, None, :].clone()
         for i in range(LAYERS):
             b = f"{p}_block_{i}"
@@ -215,7 +215,7 @@ def test_strict_mismatch_report_lists_every_problem(trans_sd):
         convert_transformer(bad, n_heads=HEADS)
 
 
-def test_cli_converts_pth_files_into_a_loadable_checkpoint(tmp_path, trans_sd):
+def test_cli_converts_pth_files_into_a_loadable_checkpoint(tmp_path, trans_sd, capsys):
     torch.save({"net": official_vq_sd(n_codes=2 * K)}, tmp_path / "vq_2k.pth")
     torch.save({"trans": trans_sd}, tmp_path / "trans.pth")
     np.save(tmp_path / "mean.npy", np.arange(263, dtype=np.float32))
@@ -233,7 +233,13 @@ def test_cli_converts_pth_files_into_a_loadable_checkpoint(tmp_path, trans_sd):
                    "--std", str(tmp_path / "std.npy")])
     assert rc == 0
     ck = load_checkpoint(out)
-    assert ck.text_encoder == {"kind": "clip", "side": False} and ck.cond_dim == COND
+    assert ck.cond_dim == COND != 512   # a condition no CLIP model builds: precomputed features only
+    assert ck.text_encoder == {"kind": "precomputed"} and "--text-feature" in capsys.readouterr().out
+    torch.save({"trans": official_transformer_sd(cond=512)}, tmp_path / "trans512.pth")   # the official width
+    assert cli_main(["convert-official", "--vq", str(tmp_path / "vq.pth"), "--trans", str(tmp_path / "trans512.pth"),
+                     "--out", str(tmp_path / "ck512"), "--heads", str(HEADS)]) == 0
+    assert load_checkpoint(tmp_path / "ck512").text_encoder == {"kind": "clip", "side": False}
+    assert "--text-feature" not in capsys.readouterr().out
     np.testing.assert_array_equal(ck.mean, np.arange(263, dtype=np.float32))
     idx = torch.randint(0, K, (1, 6, 4))
     cond = torch.randn(1, COND)
