@@ -13,13 +13,21 @@ SDK hazards handled here (see the reference notes on dynamixel-sdk 4.1):
 * the SDK's packet timeout uses a fixed 16 ms latency and ``time.time()``: ``_PortHandler``
   uses the bus's ``latency_ms`` and the injected clock (so a fake clock makes timeouts free);
 * the SDK's receive loop spins on a non-blocking read: on a real fd ``_PortHandler.readPort``
-  waits in ``select`` (<= 0.5 ms) when nothing has arrived, freeing the CPU for other work.
+  waits in ``select`` (<= 0.5 ms) when nothing has arrived, freeing the CPU for other work;
+* the SDK's receive loop reads, then checks the clock: a process descheduled between an empty
+  read and the check (a loaded host) wakes after the deadline with the reply already in the
+  input buffer, and the SDK reports "no status packet". ``_PortHandler.isPacketTimeout`` first
+  reads the bytes that were waiting when it saw the deadline pass; later bytes do not extend it,
+  so a missing reply still times out on time;
+* a pseudo-terminal's far end is a program on this host (``parco bus emulate``), whose replies
+  are as late as the OS schedules it: with ``latency_ms=None`` a pty gets ``PTY_LATENCY_MS``.
 
 Open a fake: ``DynamixelBus("virtual", 2_000_000, serial_factory=wire.serial_factory(bus, clock), clock=clock)``.
 """
 from __future__ import annotations
 
 import errno
+import re
 import select
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -45,6 +53,7 @@ class _PortHandler(sdk.PortHandler):
     def __init__(self, port_name: str, clock: Clock, latency_ms: float, serial_factory: Callable | None):
         super().__init__(port_name)
         self.clock, self.latency_ms, self.serial_factory = clock, latency_ms, serial_factory
+        self._arrived: int | None = None   # bytes waiting when the deadline was first seen past
 
     def setupPort(self, cflag_baud):  # noqa: N802 - SDK naming
         if self.serial_factory is None:
@@ -61,6 +70,9 @@ class _PortHandler(sdk.PortHandler):
         """Like the SDK's, but when nothing has arrived block up to 0.5 ms in ``select`` instead of
         returning at once: the SDK's receive loop then stops burning a core while it waits."""
         data = self.ser.read(length)
+        if self._arrived is not None:                  # past the deadline: use up what had arrived
+            self._arrived = self._arrived - len(data) if data else 0
+            return data
         if not data and self._fd is not None:
             select.select([self._fd], [], [], 0.0005)
             data = self.ser.read(length)
@@ -77,13 +89,51 @@ class _PortHandler(sdk.PortHandler):
     def setPacketTimeout(self, packet_length):  # noqa: N802
         self.packet_start_time = self.getCurrentTime()
         self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * self.latency_ms + 2.0
+        self._arrived = None
+
+    def setPacketTimeoutMillis(self, msec):  # noqa: N802
+        super().setPacketTimeoutMillis(msec)
+        self._arrived = None
+
+    def isPacketTimeout(self):  # noqa: N802
+        """True once the deadline has passed and the bytes that had arrived by then are read.
+
+        The SDK calls this right after a read that did not complete the packet. If this process
+        was descheduled in between, the reply may have arrived meanwhile (before the deadline)
+        and sit in the input buffer: those bytes, counted when the deadline is first seen, are
+        read before a timeout is declared. Bytes arriving later do not extend the deadline, and a
+        read that returns nothing ends the grace, so a missing reply times out as before.
+        """
+        if self.getTimeSinceStart() <= self.packet_timeout:
+            return False
+        if self._arrived is None:
+            self._arrived = int(self.ser.in_waiting)
+        if self._arrived > 0:
+            return False
+        self.packet_timeout = 0
+        return True
 
     def getCurrentTime(self):  # noqa: N802 - milliseconds, as the SDK expects
         return self.clock.now() * 1000.0
 
 
+PTY_LATENCY_MS = 50.0
+"""Latency assumed for a pseudo-terminal [ms] (SDK timeout about 102 ms): its far end is a program on
+this host, e.g. ``parco bus emulate``, late by however long the OS leaves it unscheduled. Measured
+on 2 cores at load 3.9: sync read round trip median 2.6 ms, p99.9 8.6 ms, max 55 ms."""
+
+
+def is_pseudo_terminal(port: str) -> bool:
+    """True for a pty slave: ``/dev/pts/N`` (Linux) or ``/dev/ttysNNN`` (macOS)."""
+    path = Path(port).resolve()
+    return path.parent == Path("/dev/pts") or re.fullmatch(r"/dev/ttys\d+", str(path)) is not None
+
+
 def detect_latency_ms(port: str) -> float:
-    """The FTDI latency timer of ``port`` from sysfs [ms], or the SDK's 16 ms when unknown."""
+    """The FTDI latency timer of ``port`` from sysfs [ms]; ``PTY_LATENCY_MS`` for a pseudo-terminal;
+    the SDK's 16 ms when unknown."""
+    if is_pseudo_terminal(port):
+        return PTY_LATENCY_MS
     name = Path(port).resolve().name
     path = Path(f"/sys/bus/usb-serial/devices/{name}/latency_timer")
     try:

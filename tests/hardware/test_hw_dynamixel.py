@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import errno
+import os
+import sys
 
 import dynamixel_sdk as sdk
 import pytest
@@ -11,9 +13,9 @@ from serial import SerialException
 from hardware import protocol as P
 from hardware.bus import CommError, PortError, ServoNotResponding
 from hardware.clock import FakeClock
-from hardware.dynamixel import DynamixelBus
+from hardware.dynamixel import PTY_LATENCY_MS, DynamixelBus, detect_latency_ms, is_pseudo_terminal
 from hardware.emulator import VirtualBus
-from hardware.wire import WireModel, serial_factory
+from hardware.wire import FakeSerial, WireModel, serial_factory
 
 IDS = [3, 7, 11]
 
@@ -152,3 +154,70 @@ def test_torque_on_refused_while_hardware_error_latched_then_reboot_clears_it():
     assert bus.read(7, "hardware_error_status") == 0
     bus.set_torque([7], True)
     assert vb[7].torque_on
+
+
+class StallingSerial(FakeSerial):
+    """In-process port whose host is descheduled for ``stall_s`` right after its next empty read
+    (what a loaded machine does to the SDK's receive loop between its read and its clock check)."""
+
+    stall_s = 0.0
+
+    def read(self, size=1):
+        out = super().read(size)
+        if not out and self.stall_s:
+            self.clock.advance(self.stall_s)
+            self.stall_s = 0.0
+        return out
+
+
+def _stalling_bus():
+    """Replies come 4 ms after the request (USB latency), so the SDK's first read finds nothing."""
+    clock, vb, ports = FakeClock(), VirtualBus(IDS), []
+
+    def make(**kwargs):
+        ports.append(StallingSerial(vb, clock, model=WireModel(usb_latency_s=0.004), **kwargs))
+        return ports[-1]
+    bus = DynamixelBus("virtual", 2_000_000, clock=clock, latency_ms=4.0, serial_factory=make)
+    bus.open()
+    bus.setup_state_read(IDS)
+    return vb, clock, bus, ports[-1]
+
+
+def test_replies_that_arrived_during_a_host_stall_are_read_not_timed_out():
+    vb, clock, bus, ser = _stalling_bus()
+    timeout_s = (2 * 4.0 + 2.0 + 5e-3 * (11 + 6) * len(IDS)) / 1e3
+    ser.stall_s = 0.03                                  # the deadline passes while the replies arrive
+    assert bus.sync_read_state(IDS).present_ticks.tolist() == [2048, 2048, 2048]
+    ser.stall_s = 0.03
+    assert bus.read(7, "present_position") == 2048
+    assert bus.stale_flushes == 0
+    # a reply that had not arrived when the deadline was seen still fails the read, and on time
+    vb.faults.delay_s[11] = 0.02
+    ser.stall_s = 0.008                                 # past the deadline: 3 and 7 waiting, 11 not yet
+    with pytest.raises(CommError, match="There is no status packet"):
+        bus.sync_read_state(IDS)
+    del vb.faults.delay_s[11]
+    # a silent servo still fails it, within one poll of the deadline (plus the stale-reply wait)
+    vb.faults.silent.add(7)
+    t0 = clock.now()
+    with pytest.raises(CommError, match="There is no status packet"):
+        bus.sync_read_state(IDS)
+    assert clock.now() - t0 <= P.wire_time_s(14 + len(IDS), 2_000_000) + timeout_s + ser.poll_s + bus.stale_wait_s
+    ser.stall_s = 0.03
+    with pytest.raises(CommError, match="There is no status packet"):
+        bus.sync_read_state(IDS)
+    assert bus.stale_flushes == 3
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux pty naming")
+def test_a_pseudo_terminal_gets_the_virtual_latency(tmp_path):
+    master, slave = os.openpty()
+    try:
+        path = os.ttyname(slave)
+        assert is_pseudo_terminal(path) and detect_latency_ms(path) == PTY_LATENCY_MS
+        bus = DynamixelBus(path, 2_000_000)
+        assert bus.latency_ms == PTY_LATENCY_MS
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert not is_pseudo_terminal(str(tmp_path / "ttyUSB0")) and detect_latency_ms(str(tmp_path / "ttyUSB0")) == 16.0
