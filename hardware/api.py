@@ -103,9 +103,11 @@ def stream_trajectory(traj: JointTrajectory | str | os.PathLike, servo_map_path:
     joints = {s.id: s.joint for s in smap.servos}
     if port == "virtual":
         emulator = emulator or _virtual_bus(smap, baud if baud in BAUD_INDEX else 2_000_000)
-        # The emulator runs in this Python process, so on a real clock its replies can be a few ms late
-        # on a loaded machine; a virtual USB latency of 8 ms (half the SDK's 16 ms default) widens the
-        # SDK's packet timeout accordingly. It costs nothing when replies are on time.
+        # The in-process emulator's replies are due at their wire-model times, never late; what a loaded
+        # machine delays is the host noticing them, and DynamixelBus reads replies that arrived while it
+        # was descheduled instead of timing out. The 8 ms host latency (half the SDK's 16 ms default)
+        # is slack in the SDK's packet timeout beyond the modelled wire time, as on an adapter with a
+        # moderate latency timer (a 20-servo read at Return Delay 250 still fits). Free when on time.
         if latency_ms is None:
             latency_ms = VIRTUAL_LATENCY_MS if isinstance(clock, RealClock) else 0.0
         bus = DynamixelBus("virtual", baud, joints=joints, clock=clock, latency_ms=latency_ms,

@@ -78,7 +78,7 @@ def test_full_stream_over_the_pty(pty_path, tmp_path):
     traj = make_traj(wave(seconds=0.4))
     cfg = StreamConfig(rate_hz=50.0, overrun_limit=10**6, bus_watchdog_20ms=50)  # tolerant of a loaded CI box
     summary = stream_trajectory(traj, tmp_path / "m.toml", port=pty_path, force=True, log_path=tmp_path / "l.jsonl",
-                                config=cfg, latency_ms=50.0)
+                                config=cfg)          # a pty gets PTY_LATENCY_MS by default
     assert summary["stopped"] is None and summary["frames_sent"] + summary["frames_skipped"] == summary["frames"]
     _, recs, events = read_stream_log(tmp_path / "l.jsonl")
     assert events[-1]["event"] == "end"
