@@ -119,8 +119,10 @@ class _PortHandler(sdk.PortHandler):
 
 PTY_LATENCY_MS = 50.0
 """Latency assumed for a pseudo-terminal [ms] (SDK timeout about 102 ms): its far end is a program on
-this host, e.g. ``parco bus emulate``, late by however long the OS leaves it unscheduled. Measured
-on 2 cores at load 3.9: sync read round trip median 2.6 ms, p99.9 8.6 ms, max 55 ms."""
+this host, e.g. ``parco bus emulate``, late by however long the OS leaves it unscheduled. 20-servo
+sync read round trip on 2 cores, 3000 reads: at load 3.9 median 2.6 ms, p99.9 8.6 ms, max 55 ms; on
+an overloaded box (load 4.9, both cores saturated at normal priority) p99 30 ms, max 0.5 s, which
+no fixed timeout covers: pass ``latency_ms`` to widen it."""
 
 
 def is_pseudo_terminal(port: str) -> bool:
