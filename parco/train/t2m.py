@@ -178,7 +178,7 @@ def init_transformer(path: str, model, spec: dict) -> None:
     condition that is a prefix of the new one, so its condition projections are copied into the first
     columns and the new columns start at zero: the fine-tune starts from the source's exact outputs. (A
     source with K > 0 slots is no prefix: its last slot averages the later phases.) ``bilateral`` may
-    differ: it changes what the side slots hold, not where the condition's values are."""
+    differ: it changes what the side slots hold, not where the condition's values are; so may ``dropout``."""
     from dataclasses import replace
 
     from parco.errors import ContractError
@@ -189,9 +189,10 @@ def init_transformer(path: str, model, spec: dict) -> None:
     if src_spec.get("side") == "slots" and spec.get("side") == "slots":  # same layout either way
         src_spec = {k: v for k, v in src_spec.items() if k != "bilateral"} | \
             ({"bilateral": True} if spec.get("bilateral") else {})
-    width, phases = source.transformer.cfg.cond_dim, spec.get("phases", 0)
+    source_cfg = replace(source.transformer.cfg, dropout=model.cfg.dropout)   # dropout holds no weights
+    width, phases = source_cfg.cond_dim, spec.get("phases", 0)
     if (phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
-            and source.transformer.cfg == replace(model.cfg, cond_dim=width)):
+            and source_cfg == replace(model.cfg, cond_dim=width)):
         base = (model.cfg.cond_dim - width) // phases  # the sentence embedding's size
         if side_dim(spec.get("side"), base) != width:
             raise ContractError(path, "--init checkpoint's condition is not a prefix of the new one")
@@ -202,8 +203,8 @@ def init_transformer(path: str, model, spec: dict) -> None:
         raise ContractError(path, f"--init checkpoint's text encoder is {source.text_encoder}, this run's {spec}; "
                                   "pass its --text-encoder/--side/--phases (or --phases K from a checkpoint without "
                                   "phase slots; --bilateral may differ)")
-    elif source.transformer.cfg != model.cfg:
-        diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.transformer.cfg, k, None) != v)
+    elif source_cfg != model.cfg:
+        diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source_cfg, k, None) != v)
         raise ContractError(path, f"--init checkpoint's transformer config differs in {', '.join(diff)}; "
                                   "pass the same --preset/--set values it was trained with")
     model.load_state_dict(state)

@@ -98,6 +98,10 @@ def test_t2m_fine_tune_from_a_checkpoint_with_null_conditions(trained):
     other = _t2m_cfg(root, data, "ft_other", 10)
     with pytest.raises(ContractError, match="n_layers"):
         train_t2m(T2MTrainConfig(**{**other.__dict__, "init": str(source / "last"), "overrides": ("n_layers=1",)}))
+    nodrop = train_t2m(T2MTrainConfig(**{**_t2m_cfg(root, data, "ft_nodrop", 10).__dict__, "init": str(source / "last"),
+                                         "overrides": ("dropout=0",)}))   # dropout holds no weights: allowed
+    assert _rows(nodrop / "val.csv")[0]["val_loss"] == _rows(source / "val.csv")[-1]["val_loss"]
+    assert load_bundle(nodrop / "last").transformer.cfg.dropout == 0
 
 
 def test_t2m_fine_tune_widens_a_checkpoint_to_phase_slots(trained):
