@@ -1,4 +1,5 @@
-"""``parco corpus build OUT_DIR --clips N --seed S`` and ``parco corpus stats DIR``."""
+"""``parco corpus build OUT_DIR --clips N --seed S``, ``parco corpus extend BASE EXTRA OUT`` and
+``parco corpus stats DIR``."""
 from __future__ import annotations
 
 import argparse
@@ -17,6 +18,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     b.add_argument("--heldout-rate", type=float, default=0.08,
                    help="share of clips forced to show a held-out composition (test split only)")
     b.add_argument("--no-features", action="store_true", help="write joints, texts and labels only")
+    e = sub.add_parser("extend", help="BASE's corpus with EXTRA's train clips added to its train split "
+                                      "(val, test, Mean/Std and held-out list stay BASE's)")
+    e.add_argument("base")
+    e.add_argument("extra", help="another build (e.g. another --seed); only its train split is used")
+    e.add_argument("out")
+    e.add_argument("--tag", type=int, default=1, help="digit replacing the leading 0 of EXTRA's clip numbers "
+                                                      "(default 1)")
     s = sub.add_parser("stats", help="print corpus statistics")
     s.add_argument("dir")
     s.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -29,6 +37,10 @@ def main(args) -> int:
         cfg = CorpusConfig(clips=args.clips, seed=args.seed, heldout_rate=args.heldout_rate,
                            features=not args.no_features)
         build_corpus(args.out_dir, cfg, jobs=args.jobs)
+        return 0
+    if args.action == "extend":
+        from parco.corpus.extend import extend_corpus
+        extend_corpus(args.base, args.extra, args.out, tag=args.tag)
         return 0
     from parco.corpus.stats import corpus_stats, format_stats
     stats = corpus_stats(args.dir)

@@ -146,3 +146,39 @@ def test_stats_on_real_humanml3d_sample(shared_sample):
     assert s["clips"] >= 1 and s["frames"] > 0 and s["captions"] == 0  # sample ships no texts
     # stance from the published contact channels: displacement below sqrt(0.002) m per frame
     assert 0.0 < s["max_stance_foot_speed_m_per_frame"] < np.sqrt(0.002) + 1e-6
+
+
+def test_extend_adds_only_the_extra_train_clips_and_keeps_the_base_evaluation(corpus, tmp_path, capsys):
+    extra = tmp_path / "extra"
+    build_corpus(extra, CorpusConfig(clips=20, seed=8, heldout_rate=0.3), jobs=1, log=lambda *_: None)
+    out = tmp_path / "out"
+    assert cli_main(["corpus", "extend", str(corpus), str(extra), str(out), "--tag", "3"]) == 0
+    base_train, extra_train = read_names(corpus / "train.txt"), read_names(extra / "train.txt")
+    added = ["M3" + n[2:] if n.startswith("M") else "3" + n[1:] for n in extra_train]
+    assert read_names(out / "train.txt") == base_train + added
+    for split in ("val", "test"):
+        assert read_names(out / f"{split}.txt") == read_names(corpus / f"{split}.txt")
+    for name, src in [(n, corpus / "new_joint_vecs" / f"{n}.npy") for n in base_train[:2]] + \
+            [(a, extra / "new_joint_vecs" / f"{n}.npy") for a, n in zip(added[:2], extra_train[:2])]:
+        np.testing.assert_array_equal(np.load(out / "new_joint_vecs" / f"{name}.npy"), np.load(src))
+    assert (out / "texts" / f"{added[0]}.txt").read_text() == (extra / "texts" / f"{extra_train[0]}.txt").read_text()
+    np.testing.assert_array_equal(np.load(out / "Mean.npy"), np.load(corpus / "Mean.npy"))
+    assert json.loads((out / "heldout.json").read_text()) == json.loads((corpus / "heldout.json").read_text())
+    assert json.loads((out / "corpus.json").read_text())["extended"]["added_train"] == len(added)
+    # tagging the same names again collides; nothing is written
+    assert cli_main(["corpus", "extend", str(out), str(extra), str(tmp_path / "again"), "--tag", "3"]) == 2
+    assert "collide" in capsys.readouterr().err and not (tmp_path / "again").exists()
+
+
+def test_extend_refuses_extra_train_clips_showing_a_heldout_composition(corpus, tmp_path, capsys):
+    extra = tmp_path / "extra"
+    build_corpus(extra, CorpusConfig(clips=10, seed=9, heldout_rate=0.0), jobs=1, log=lambda *_: None)
+    name = read_names(extra / "train.txt")[0]
+    a, b = HELDOUT_PAIRS[0]
+    (extra / "labels" / f"{name}.json").write_text(json.dumps(   # a train clip that shows a held-out pair
+        {"Root": [{"action": a, "start": 0.0, "end": 2.0}], "R_Arm": [{"action": b, "start": 0.5, "end": 1.5}]}))
+    assert cli_main(["corpus", "extend", str(corpus), str(extra), str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "held-out composition" in err and name in err and not (tmp_path / "out").exists()
+    assert cli_main(["corpus", "extend", str(corpus), str(tmp_path / "nope"), str(tmp_path / "out")]) == 2
+    assert "no complete corpus" in capsys.readouterr().err
