@@ -94,6 +94,7 @@ a slice that fails releases the others.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import threading
 import warnings
@@ -607,7 +608,7 @@ def _native_fits(model: ParCoTransformer, precision: str, stacked: bool, kernels
 
 def guidance_ok(scale) -> bool:
     """The one rule for a classifier-free guidance scale: finite and >= 0 (1 = off)."""
-    return isinstance(scale, (int, float)) and math.isfinite(scale) and scale >= 0
+    return isinstance(scale, numbers.Real) and math.isfinite(scale) and scale >= 0
 
 
 def _widest_packed_input(model: ParCoTransformer) -> int:
