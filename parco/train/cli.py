@@ -50,6 +50,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     vq.add_argument("--val-every", type=int, default=1000)
     vq.add_argument("--log-every", type=int, default=50)
     vq.add_argument("--limit", type=int, default=None, help="use at most N clips per split")
+    vq.add_argument("--init", default=None, help="start from this checkpoint's VQ-VAE weights and codebooks "
+                                                 "(fine-tuning on more data: same model config and Mean/Std, "
+                                                 "fresh optimiser)")
     _common(vq)
 
     tok = sub.add_parser("tokenize", help="encode the dataset with a trained VQ-VAE")

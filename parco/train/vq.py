@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from parco.train import loop
-from parco.train.ckpt import save_bundle
+from parco.errors import ContractError
+from parco.train.ckpt import load_bundle, save_bundle
 from parco.train.run_io import RunDir
 from parco.train.source import Dataset, load_split, split_parts
 
@@ -49,6 +50,7 @@ class VQTrainConfig:
     amp: bool = True
     progress: bool = True
     limit: int | None = None  # use at most this many clips per split (quick runs)
+    init: str | None = None   # start from this checkpoint's VQ-VAE weights and codebooks (fresh optimiser)
 
 
 def sample_windows(ds: Dataset, idx: np.ndarray, starts: np.ndarray, window: int) -> np.ndarray:
@@ -91,6 +93,25 @@ def validate(model, val_x: np.ndarray, kind: str, partition: str, device, batch:
     return {f"val_{k}": v / n for k, v in sums.items()}
 
 
+def init_vq(path: str, model, train: Dataset) -> None:
+    """Copy the VQ-VAE of checkpoint ``path`` (weights and codebook buffers) into ``model``.
+
+    The source must have the same model config, dataset kind and Mean/Std as this run: a fine-tune on
+    more clips (``parco corpus extend`` keeps the base corpus's statistics) then starts from the source's
+    exact reconstructions and codes."""
+    source = load_bundle(path, with_transformer=False)
+    if source.dataset != train.kind:
+        raise ContractError(path, f"--init checkpoint is for dataset {source.dataset}, this run's is {train.kind}")
+    if source.vqvae.cfg != model.cfg:
+        diff = sorted(k for k, v in vars(model.cfg).items() if getattr(source.vqvae.cfg, k, None) != v)
+        raise ContractError(path, f"--init checkpoint's VQ-VAE config differs in {', '.join(diff)}; "
+                                  "pass the same --preset/--partition/--set values it was trained with")
+    if not (np.allclose(source.mean, train.mean) and np.allclose(source.std, train.std)):
+        raise ContractError(path, "--init checkpoint's Mean/Std differ from this dataset's; fine-tune on data "
+                                  "with the same statistics (e.g. `parco corpus extend` of its corpus)")
+    model.load_state_dict(source.vqvae.state_dict())
+
+
 def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
     """Run stage-1 training; returns the run directory (``best``/``last`` checkpoints inside)."""
     from parco.config import VQConfig
@@ -107,10 +128,12 @@ def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
     state = loop.RunState()
     if resume and run.has_state():
         state = run.resume(model, opt)
+    elif cfg.init:
+        init_vq(cfg.init, model, train)
     net = dist.wrap(model)
     val_x = fixed_val_windows(val, cfg.val_windows, cfg.window, cfg.seed)
     total = cfg.warmup + cfg.iters
-    meta = {"dataset": train.kind, "partition": cfg.partition, "window": cfg.window}
+    meta = {"dataset": train.kind, "partition": cfg.partition, "window": cfg.window, "init": cfg.init}
 
     def checkpoint(name: str) -> None:
         save_bundle(run.path / name, vq=model, mean=train.mean, std=train.std, meta=meta | {"step": state.step})

@@ -153,6 +153,26 @@ def test_vq_resume_restores_codebook_statistics(trained):
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
+def test_vq_fine_tune_starts_from_the_checkpoint_and_refuses_another_config(trained, capsys):
+    root, data, _ = trained
+    source = root / "vq" / "last"
+
+    def cfg(out, **kw):
+        return VQTrainConfig(data=str(data), out=str(root / out), preset="tiny", batch=16, lr=1e-3, warmup=2,
+                             iters=2, milestones=(100,), val_every=4, val_windows=32, threads=1, progress=False,
+                             init=str(source), **kw)
+
+    run = train_vq(cfg("vq_init"))
+    first = _rows(run / "val.csv")[0]   # step 0: before any update, the source's exact model
+    assert int(first["step"]) == 0
+    assert float(first["val_recon"]) == pytest.approx(float(_rows(root / "vq" / "val.csv")[-1]["val_recon"]), rel=1e-5)
+    assert load_bundle(run / "last", with_transformer=False).extra["init"] == str(source)
+    rc = cli(["train", "vq", "--data", str(data), "--out", str(root / "vq_bad"), "--preset", "tiny",
+              "--set", "codebook_size=32", "--iters", "1", "--threads", "1", "--no-progress", "--init", str(source)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "codebook_size" in err and "--init" in err
+
+
 def test_cli_missing_dataset_is_one_line_error(tmp_path, capsys):
     rc = cli(["train", "vq", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--preset", "tiny"])
     err = capsys.readouterr().err.strip()
