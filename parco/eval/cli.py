@@ -154,6 +154,17 @@ def sampling_options(args) -> dict:
             "stop": args.stop, "guidance": 1.0 if args.guidance is None else float(args.guidance)}
 
 
+def guidance_note(bundle, guidance: float | None, name) -> str | None:
+    """The line that says eval samples below the guidance the checkpoint recommends (None when it does not)."""
+    if bundle is None or bundle.transformer is None or guidance is not None:
+        return None
+    recommended = float((bundle.extra or {}).get("guidance", 1.0))
+    if recommended == 1.0:
+        return None
+    return (f"note: sampling at guidance 1 (the official protocol); {name} recommends --guidance {recommended:g}, "
+            "which `parco generate` and `parco run` use: pass it to measure those")
+
+
 def main(args) -> int:
     from parco.eval.threads import torch_threads
 
@@ -180,6 +191,8 @@ def _main(args) -> int:
     wanted = {"real", "vq", "model"} if args.source == "auto" else set(args.source.split(","))
     needs_model = bool(wanted & {"vq", "model"}) or args.part_accuracy or args.left_right
     bundle = load_bundle(args.checkpoint) if needs_model else None
+    if note := guidance_note(bundle, args.guidance, args.checkpoint):
+        log(note)
     results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator, "sampling": sampling_options(args)}
     sources = _sources(args, bundle) if args.source != "none" else []
     if sources:

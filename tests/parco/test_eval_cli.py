@@ -162,3 +162,18 @@ def test_reranked_generator_keeps_the_pick_of_select_candidate(world):
         assert i == rr.picks[t] and np.array_equal(out[t], feats[i])
     with pytest.raises(Exception, match="candidates"):
         RerankedGenerator(base, 0)
+
+
+def test_eval_notes_when_it_samples_below_the_checkpoints_recommended_guidance(world):
+    from parco.eval.cli import guidance_note
+    from parco.train.ckpt import load_bundle
+
+    _, _, ckpt = world
+    plain = load_bundle(ckpt)
+    guided = load_bundle(ckpt)
+    guided.extra = {"guidance": 2.5, "cond_drop": 0.1}
+    assert "recommends --guidance 2.5" in guidance_note(guided, None, "ck")
+    assert guidance_note(guided, 2.5, "ck") is None and guidance_note(guided, 1.0, "ck") is None
+    assert guidance_note(plain, None, "ck") is None and guidance_note(None, None, "ck") is None
+    guided.transformer = None   # a VQ-only checkpoint samples nothing
+    assert guidance_note(guided, None, "ck") is None
