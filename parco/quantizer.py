@@ -10,7 +10,8 @@ Behaviour, as in the official code:
 * ``codebook`` (K, D) is a persistent buffer, zero-initialised; it is the only state
   saved in a checkpoint. The EMA accumulators ``code_sum``/``code_count`` and the
   ``initialized`` flag are non-persistent buffers, so a resumed training run
-  re-initialises the codebook from its first batch (official behaviour, §3.3).
+  re-initialises the codebook from its first batch (official behaviour, §3.3), unless
+  :meth:`EMAResetQuantizer.warm_start` continues from the loaded codebook (``train vq --init``).
 * The first *training* forward initialises the codebook from the batch latents (tiled
   with N(0, (0.01/sqrt(D))^2) noise when the batch has fewer than K latents).
 * Lookup by squared L2 ``|x|^2 - 2 x.c + |c|^2``, argmin (lowest index wins ties).
@@ -65,6 +66,17 @@ class EMAResetQuantizer(nn.Module):
         self.codebook.copy_(rows)
         self.code_sum.copy_(rows)
         self.code_count.fill_(1.0)
+        self.initialized.fill_(True)
+
+    @torch.no_grad()
+    def warm_start(self, count: float) -> None:
+        """Continue training from the loaded ``codebook`` instead of re-initialising it from the first batch:
+        every code starts alive with EMA count ``count`` (> 0; about the latents per code of one batch) and the
+        matching sum, so the first EMA steps move the codes by ``1 - mu`` and dead-code reset acts as usual."""
+        if not count > 0:
+            raise ValueError(f"warm-start count must be > 0, got {count}")
+        self.code_count.fill_(float(count))
+        self.code_sum.copy_(self.codebook * float(count))
         self.initialized.fill_(True)
 
     def quantize(self, x: torch.Tensor) -> torch.Tensor:

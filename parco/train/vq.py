@@ -93,12 +93,15 @@ def validate(model, val_x: np.ndarray, kind: str, partition: str, device, batch:
     return {f"val_{k}": v / n for k, v in sums.items()}
 
 
-def init_vq(path: str, model, train: Dataset) -> None:
-    """Copy the VQ-VAE of checkpoint ``path`` (weights and codebook buffers) into ``model``.
+def init_vq(path: str, model, train: Dataset, latents_per_batch: int) -> None:
+    """Copy the VQ-VAE of checkpoint ``path`` (weights and codebooks) into ``model`` and warm-start the EMA.
 
     The source must have the same model config, dataset kind and Mean/Std as this run: a fine-tune on
     more clips (``parco corpus extend`` keeps the base corpus's statistics) then starts from the source's
-    exact reconstructions and codes."""
+    exact reconstructions and codes. A checkpoint holds no EMA statistics, so every code starts alive with
+    the mean count of one batch (``latents_per_batch / K``): the codes then move slowly, so the code ids,
+    and a transformer trained on them, stay valid, where the official first-batch re-initialisation
+    would renumber every code."""
     source = load_bundle(path, with_transformer=False)
     if source.dataset != train.kind:
         raise ContractError(path, f"--init checkpoint is for dataset {source.dataset}, this run's is {train.kind}")
@@ -110,6 +113,8 @@ def init_vq(path: str, model, train: Dataset) -> None:
         raise ContractError(path, "--init checkpoint's Mean/Std differ from this dataset's; fine-tune on data "
                                   "with the same statistics (e.g. `parco corpus extend` of its corpus)")
     model.load_state_dict(source.vqvae.state_dict())
+    for part in model.parts.values():
+        part.quantizer.warm_start(latents_per_batch / part.quantizer.codebook_size)
 
 
 def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
@@ -129,7 +134,7 @@ def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
     if resume and run.has_state():
         state = run.resume(model, opt)
     elif cfg.init:
-        init_vq(cfg.init, model, train)
+        init_vq(cfg.init, model, train, cfg.batch * (cfg.window // vq_cfg.rate))
     net = dist.wrap(model)
     val_x = fixed_val_windows(val, cfg.val_windows, cfg.window, cfg.seed)
     total = cfg.warmup + cfg.iters

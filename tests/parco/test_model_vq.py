@@ -60,6 +60,31 @@ def test_quantizer_first_training_batch_initialises_then_ema_moves_codes():
     assert set(q.state_dict()) == {"codebook"}                 # EMA state is not saved (official)
 
 
+def test_quantizer_warm_start_keeps_a_loaded_codebook_through_the_first_step():
+    torch.manual_seed(0)
+    src = EMAResetQuantizer(8, 4, mu=0.99)
+    src.codebook.copy_(torch.randn(8, 4))
+    ids = torch.tensor([5, 2, 7, 0, 3, 6, 1, 4]).repeat(3)
+    z = src.codebook[ids].T[None] + 0.01 * torch.randn(1, 4, 24)   # latents near the codes, shuffled
+    cold = EMAResetQuantizer(8, 4, mu=0.99)
+    cold.load_state_dict(src.state_dict())
+    cold.train()
+    cold(z)                                                   # official: re-initialised from the batch
+    warm = EMAResetQuantizer(8, 4, mu=0.99)
+    warm.load_state_dict(src.state_dict())
+    warm.warm_start(3.0)
+    warm.train()
+    out = warm(z)
+    assert torch.equal(out.indices.reshape(-1), ids)                             # the loaded ids
+    x = z.permute(0, 2, 1).reshape(-1, 4)
+    onehot = F.one_hot(ids, 8).T.float()
+    expected = (0.99 * 3.0 * src.codebook + 0.01 * onehot @ x) / (0.99 * 3.0 + 0.01 * 3.0)
+    torch.testing.assert_close(warm.codebook, expected)         # one EMA step from the loaded codes
+    assert torch.equal(cold.quantize(x), torch.arange(8).repeat(3))              # renumbered by the batch
+    with pytest.raises(ValueError, match="count"):
+        warm.warm_start(0.0)
+
+
 def test_quantizer_tiles_small_batches_and_lookup_is_nearest():
     q = EMAResetQuantizer(32, 3)
     q.train()

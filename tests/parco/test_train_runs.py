@@ -158,7 +158,7 @@ def test_vq_fine_tune_starts_from_the_checkpoint_and_refuses_another_config(trai
     source = root / "vq" / "last"
 
     def cfg(out, **kw):
-        return VQTrainConfig(data=str(data), out=str(root / out), preset="tiny", batch=16, lr=1e-3, warmup=2,
+        return VQTrainConfig(data=str(data), out=str(root / out), preset="tiny", batch=16, lr=1e-4, warmup=2,
                              iters=2, milestones=(100,), val_every=4, val_windows=32, threads=1, progress=False,
                              init=str(source), **kw)
 
@@ -166,7 +166,17 @@ def test_vq_fine_tune_starts_from_the_checkpoint_and_refuses_another_config(trai
     first = _rows(run / "val.csv")[0]   # step 0: before any update, the source's exact model
     assert int(first["step"]) == 0
     assert float(first["val_recon"]) == pytest.approx(float(_rows(root / "vq" / "val.csv")[-1]["val_recon"]), rel=1e-5)
-    assert load_bundle(run / "last", with_transformer=False).extra["init"] == str(source)
+    tuned = load_bundle(run / "last", with_transformer=False)
+    assert tuned.extra["init"] == str(source)
+    # the code ids stay those of the source (the EMA is warm-started, not re-initialised from a batch)
+    from parco.train.source import load_split
+    from parco.train.vq import fixed_val_windows, to_parts
+
+    val = load_split(str(data), "val", min_frames=64)
+    parts = to_parts(fixed_val_windows(val, 16, 64, 0), val.kind, "six", "cpu")
+    src = load_bundle(source, with_transformer=False).vqvae
+    same = [(src.parts[p].encode(x) == tuned.vqvae.parts[p].encode(x)).float().mean().item() for p, x in parts.items()]
+    assert min(same) > 0.8 and sum(same) / len(same) > 0.9, same   # re-initialised from a batch: renumbered
     rc = cli(["train", "vq", "--data", str(data), "--out", str(root / "vq_bad"), "--preset", "tiny",
               "--set", "codebook_size=32", "--iters", "1", "--threads", "1", "--no-progress", "--init", str(source)])
     err = capsys.readouterr().err.strip()
