@@ -49,6 +49,7 @@ class EMAResetQuantizer(nn.Module):
         self.register_buffer("code_sum", torch.zeros(self.codebook_size, self.code_dim), persistent=False)
         self.register_buffer("code_count", torch.zeros(self.codebook_size), persistent=False)
         self.register_buffer("initialized", torch.zeros((), dtype=torch.bool), persistent=False)
+        self.frozen = False   # True: the codebook stays as loaded even in training mode (decoder-only fine-tune)
 
     # ----- helpers ----------------------------------------------------------------------
     def _tile(self, x: torch.Tensor) -> torch.Tensor:
@@ -110,11 +111,12 @@ class EMAResetQuantizer(nn.Module):
         if d != self.code_dim:
             raise ValueError(f"quantizer expects {self.code_dim} channels, got z of shape {tuple(z.shape)}")
         x = z.permute(0, 2, 1).reshape(-1, d).float()                   # (B*L, D)
-        if self.training and not bool(self.initialized):
+        update = self.training and not self.frozen
+        if update and not bool(self.initialized):
             self._init_codebook(x.detach())
         idx = self.quantize(x)
         x_q = F.embedding(idx, self.codebook)                          # looked up before the EMA update
-        if self.training:
+        if update:
             perplexity = self._ema_update(x.detach(), idx)
         else:
             perplexity = _perplexity(torch.bincount(idx, minlength=self.codebook_size).to(x.dtype))

@@ -53,6 +53,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     vq.add_argument("--init", default=None, help="start from this checkpoint's VQ-VAE weights and codebooks "
                                                  "(fine-tuning on more data: same model config and Mean/Std, "
                                                  "fresh optimiser)")
+    vq.add_argument("--freeze-encoder", action="store_true",
+                    help="with --init: train the decoders only; the encoders and codebooks stay fixed, so every "
+                         "clip keeps its code ids and a transformer trained on them stays valid")
     _common(vq)
 
     tok = sub.add_parser("tokenize", help="encode the dataset with a trained VQ-VAE")

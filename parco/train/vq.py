@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from parco.train import loop
-from parco.errors import ContractError
+from parco.errors import ContractError, ParcoError
 from parco.train.ckpt import load_bundle, save_bundle
 from parco.train.run_io import RunDir
 from parco.train.source import Dataset, load_split, split_parts
@@ -51,6 +51,7 @@ class VQTrainConfig:
     progress: bool = True
     limit: int | None = None  # use at most this many clips per split (quick runs)
     init: str | None = None   # start from this checkpoint's VQ-VAE weights and codebooks (fresh optimiser)
+    freeze_encoder: bool = False   # with init: train the decoders only (encoders and codebooks fixed: same code ids)
 
 
 def sample_windows(ds: Dataset, idx: np.ndarray, starts: np.ndarray, window: int) -> np.ndarray:
@@ -117,11 +118,21 @@ def init_vq(path: str, model, train: Dataset, latents_per_batch: int) -> None:
         part.quantizer.warm_start(latents_per_batch / part.quantizer.codebook_size)
 
 
+def freeze_codes(model) -> None:
+    """Fix every part's encoder and codebook, so the code ids of any clip (and a transformer trained on them)
+    stay exactly valid while the decoders learn."""
+    for part in model.parts.values():
+        part.encoder.requires_grad_(False)
+        part.quantizer.frozen = True
+
+
 def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
     """Run stage-1 training; returns the run directory (``best``/``last`` checkpoints inside)."""
     from parco.config import VQConfig
     from parco.vqvae import ParCoVQVAE
 
+    if cfg.freeze_encoder and not cfg.init:
+        raise ParcoError("--freeze-encoder trains the decoders of a trained VQ-VAE: pass --init CKPT")
     dist = loop.Dist.setup(cfg.device, cfg.threads)
     train = load_split(cfg.data, "train", min_frames=cfg.window, limit=cfg.limit)
     val = load_split(cfg.data, "val", min_frames=cfg.window, limit=cfg.limit)
@@ -135,10 +146,13 @@ def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
         state = run.resume(model, opt)
     elif cfg.init:
         init_vq(cfg.init, model, train, cfg.batch * (cfg.window // vq_cfg.rate))
+    if cfg.freeze_encoder:
+        freeze_codes(model)
     net = dist.wrap(model)
     val_x = fixed_val_windows(val, cfg.val_windows, cfg.window, cfg.seed)
     total = cfg.warmup + cfg.iters
-    meta = {"dataset": train.kind, "partition": cfg.partition, "window": cfg.window, "init": cfg.init}
+    meta = {"dataset": train.kind, "partition": cfg.partition, "window": cfg.window, "init": cfg.init,
+            "freeze_encoder": cfg.freeze_encoder}
 
     def checkpoint(name: str) -> None:
         save_bundle(run.path / name, vq=model, mean=train.mean, std=train.std, meta=meta | {"step": state.step})

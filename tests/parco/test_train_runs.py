@@ -183,6 +183,23 @@ def test_vq_fine_tune_starts_from_the_checkpoint_and_refuses_another_config(trai
     assert rc == 2 and len(err.splitlines()) == 1 and "codebook_size" in err and "--init" in err
 
 
+def test_vq_decoder_only_fine_tune_keeps_encoders_and_codebooks(trained, capsys):
+    root, data, _ = trained
+    source = root / "vq" / "last"
+    run = train_vq(VQTrainConfig(data=str(data), out=str(root / "vq_dec"), preset="tiny", batch=16, lr=1e-3,
+                                 warmup=2, iters=4, milestones=(100,), val_every=6, val_windows=8, threads=1,
+                                 progress=False, init=str(source), freeze_encoder=True))
+    a = load_bundle(source, with_transformer=False).vqvae.state_dict()
+    b = load_bundle(run / "last", with_transformer=False).vqvae.state_dict()
+    fixed = [k for k in a if ".encoder." in k or k.endswith("quantizer.codebook")]
+    assert fixed and all(torch.equal(a[k], b[k]) for k in fixed)
+    assert any(not torch.equal(a[k], b[k]) for k in a if ".decoder." in k)
+    rc = cli(["train", "vq", "--data", str(data), "--out", str(root / "vq_dec_bad"), "--preset", "tiny",
+              "--freeze-encoder"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--init" in err
+
+
 def test_cli_missing_dataset_is_one_line_error(tmp_path, capsys):
     rc = cli(["train", "vq", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--preset", "tiny"])
     err = capsys.readouterr().err.strip()
