@@ -235,7 +235,8 @@ def main(args) -> int:
         mean, std = (np.load(p, allow_pickle=False).astype(np.float32).reshape(-1) for p in (args.mean, args.std))
     from parco.text import spec_dim
 
-    clip = trans.cfg.cond_dim == spec_dim(CLIP_SPEC)   # else no CLIP model builds its condition
+    clip_dim = spec_dim(CLIP_SPEC)
+    clip = trans.cfg.cond_dim == clip_dim   # else no CLIP model builds its condition
     save_checkpoint(args.out, Checkpoint(dataset=vq.dataset, vqvae=vq, transformer=trans, mean=mean, std=std,
                                          text_encoder=dict(CLIP_SPEC) if clip else {"kind": "precomputed"},
                                          extra={"source": "official ParCo", "vq": str(args.vq), "trans": str(args.trans)}))
@@ -243,7 +244,7 @@ def main(args) -> int:
     print(f"wrote {args.out}: dataset {vq.dataset}, transformer {counts['total']:,} values, "
           f"VQ-VAE {vq.parameter_counts()['learnable']:,} learnable"
           + ("" if mean is not None else "; no --mean/--std given: the checkpoint has no normalisation statistics")
-          + ("" if clip else f"; its condition is {trans.cfg.cond_dim} values, not CLIP's {spec_dim(CLIP_SPEC)}: "
+          + ("" if clip else f"; its condition is {trans.cfg.cond_dim} values, not CLIP's {clip_dim}: "
                              "generate with --text-feature FEAT.npy"))
     return 0
 
