@@ -100,9 +100,9 @@ def init_vq(path: str, model, train: Dataset, latents_per_batch: int) -> None:
     The source must have the same model config, dataset kind and Mean/Std as this run: a fine-tune on
     more clips (``parco corpus extend`` keeps the base corpus's statistics) then starts from the source's
     exact reconstructions and codes. A checkpoint holds no EMA statistics, so every code starts alive with
-    the mean count of one batch (``latents_per_batch / K``): the codes then move slowly, so the code ids,
-    and a transformer trained on them, stay valid, where the official first-batch re-initialisation
-    would renumber every code."""
+    the mean count of one batch (``latents_per_batch / K``): the code ids then drift with training instead
+    of being renumbered at once by the official first-batch re-initialisation. A transformer trained on the
+    old ids needs retraining after a long fine-tune; ``freeze_encoder`` keeps them exactly."""
     source = load_bundle(path, with_transformer=False)
     if source.dataset != train.kind:
         raise ContractError(path, f"--init checkpoint is for dataset {source.dataset}, this run's is {train.kind}")
