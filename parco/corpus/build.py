@@ -163,6 +163,14 @@ def feature_stats(total: np.ndarray, total_sq: np.ndarray, n: int, n_joints: int
     return mean.astype(np.float32), np.maximum(std, 1e-6).astype(np.float32)
 
 
+def write_split_lists(root: Path, splits: dict[str, list[str]], all_names: list[str]) -> None:
+    """The layout's clip lists, one name a line: ``train/val/test.txt`` from ``splits``, ``train_val.txt``
+    (train then val) and ``all.txt`` (``all_names``, in that order)."""
+    lists = dict(splits) | {"train_val": splits["train"] + splits["val"], "all": all_names}
+    for name, names in lists.items():
+        (root / f"{name}.txt").write_text("".join(n + "\n" for n in names))
+
+
 def build_corpus(out_dir, cfg: CorpusConfig, *, jobs: int | None = None, log=print) -> dict:
     """Write the corpus (see module docstring); returns the manifest."""
     if cfg.clips < 1:
@@ -187,10 +195,7 @@ def build_corpus(out_dir, cfg: CorpusConfig, *, jobs: int | None = None, log=pri
             results = [r for part in pool.map(_work, tasks) for r in part]
     results.sort(key=lambda r: (r["name"].lstrip("M"), r["name"]))
     splits = {s: [r["name"] for r in results if r["split"] == s] for s in ("train", "val", "test")}
-    for s, names in splits.items():
-        (root / f"{s}.txt").write_text("".join(n + "\n" for n in names))
-    (root / "all.txt").write_text("".join(r["name"] + "\n" for r in results))
-    (root / "train_val.txt").write_text("".join(n + "\n" for n in splits["train"] + splits["val"]))
+    write_split_lists(root, splits, [r["name"] for r in results])
     if cfg.features:
         train = [r for r in results if r["split"] == "train"] or results
         mean, std = feature_stats(sum(r["sum"] for r in train), sum(r["sumsq"] for r in train),

@@ -19,14 +19,11 @@ import re
 import shutil
 from pathlib import Path
 
-from parco.corpus.build import CorpusError
+from parco.corpus.build import CorpusError, write_split_lists
+from parco.data.layout import read_names
 
 SUBDIRS = (("new_joints", ".npy"), ("new_joint_vecs", ".npy"), ("texts", ".txt"), ("labels", ".json"))
 _NAME = re.compile(r"(M?)0(\d{5})")
-
-
-def _names(root: Path, split: str) -> list[str]:
-    return [n for n in (root / f"{split}.txt").read_text(encoding="utf-8").split() if n]
 
 
 def _manifest(root: Path, what: str) -> dict:
@@ -62,8 +59,8 @@ def extend_corpus(base, extra, out, *, tag: int = 1, log=print) -> dict:
     base_manifest, extra_manifest = _manifest(base, "BASE"), _manifest(extra, "EXTRA")
     if out.exists() and any(out.iterdir()):
         raise CorpusError(f"{out}: not empty; choose an empty or new folder")
-    splits = {s: _names(base, s) for s in ("train", "val", "test")}
-    added = {renamed(n, tag): n for n in _names(extra, "train")}
+    splits = {s: read_names(base / f"{s}.txt") for s in ("train", "val", "test")}
+    added = {renamed(n, tag): n for n in read_names(extra / "train.txt")}
     clash = sorted(set(added) & {n for v in splits.values() for n in v})
     if clash:
         raise CorpusError(f"EXTRA's tagged names collide with BASE's ({', '.join(clash[:3])}, ...); pass another --tag")
@@ -81,18 +78,15 @@ def extend_corpus(base, extra, out, *, tag: int = 1, log=print) -> dict:
                 src = root / sub / f"{name_of(n)}{ext}"
                 if src.is_file():
                     _place(src, out / sub / f"{n}{ext}")
-    train = splits["train"] + list(added)
-    lists = {"train": train, "val": splits["val"], "test": splits["test"], "train_val": train + splits["val"],
-             "all": train + splits["val"] + splits["test"]}
-    for split, names in lists.items():
-        (out / f"{split}.txt").write_text("".join(n + "\n" for n in names))
+    lists = {"train": splits["train"] + list(added), "val": splits["val"], "test": splits["test"]}
+    write_split_lists(out, lists, lists["train"] + lists["val"] + lists["test"])
     for f in ("Mean.npy", "Std.npy", "heldout.json"):
         if (base / f).is_file():
             shutil.copy2(base / f, out / f)
     manifest = {"schema": base_manifest.get("schema", "ParcoCorpus/1"), "config": base_manifest.get("config"),
                 "extended": {"base": str(base), "extra": str(extra), "extra_config": extra_manifest.get("config"),
                              "tag": tag, "added_train": len(added)},
-                "clips": len(lists["all"]), "splits": {s: len(lists[s]) for s in ("train", "val", "test")},
+                "clips": sum(map(len, lists.values())), "splits": {s: len(v) for s, v in lists.items()},
                 "fps": base_manifest.get("fps")}
     (out / "corpus.json").write_text(json.dumps(manifest, indent=1))
     log(f"wrote {out}: {len(splits['train'])} + {len(added)} train clips, BASE's {len(splits['val'])} val and "
