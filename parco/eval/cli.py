@@ -156,9 +156,11 @@ def sampling_options(args) -> dict:
 
 def guidance_note(bundle, guidance: float | None, name) -> str | None:
     """The line that says eval samples below the guidance the checkpoint recommends (None when it does not)."""
+    from parco.model_zoo import guidance_scale
+
     if bundle is None or bundle.transformer is None or guidance is not None:
         return None
-    recommended = float((bundle.extra or {}).get("guidance", 1.0))
+    recommended = guidance_scale(bundle.extra or {}, None, name)   # the checkpoint's own scale
     if recommended == 1.0:
         return None
     return (f"note: sampling at guidance 1 (the official protocol); {name} recommends --guidance {recommended:g}, "
