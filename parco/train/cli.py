@@ -96,6 +96,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--cond-drop", type=float, default=0.0,
                      help="probability of training a sample on the null (all-zero) condition, for "
                           "classifier-free guidance at sampling time (official: 0)")
+    t2m.add_argument("--sample-weight", default="uniform", choices=("uniform", "tokens"),
+                     help="how batch items are drawn: uniform over items (official: one per time-ranged caption "
+                          "and one per clip), or in proportion to each item's code count, so long multi-phase "
+                          "clips are drawn as often as their share of the motion")
     t2m.add_argument("--batch", type=int, default=128)
     t2m.add_argument("--lr", type=float, default=1e-4)
     t2m.add_argument("--iters", type=int, default=300_000)

@@ -31,7 +31,7 @@ from parco.train.ckpt import load_bundle, save_bundle
 from parco.train.run_io import RunDir
 from parco.data.layout import dataset_fps
 from parco.train.source import load_split
-from parco.train.t2m_data import Vocab, make_batch, t2m_loss, token_accuracy
+from parco.train.t2m_data import Vocab, item_picker, make_batch, t2m_loss, token_accuracy
 from parco.train.tokenize import load_tokens, tokens_path
 
 
@@ -51,6 +51,7 @@ class T2MTrainConfig:
     fuse: bool = True              # coordination on/off (ablation)
     init: str | None = None        # start from this checkpoint's transformer weights (fine-tuning; fresh optimiser)
     cond_drop: float = 0.0         # classifier-free guidance training: P(condition -> null condition) per sample
+    sample_weight: str = "uniform"  # batch items: "uniform" (official) or "tokens" (P ~ code count; t2m_data)
     batch: int = 128
     lr: float = 1e-4
     iters: int = 300_000
@@ -258,12 +259,13 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
 
     if state.step == 0:
         evaluate_and_save()
+    pick_items = item_picker([c.shape[1] for c in train.codes], cfg.sample_weight)
     bar = loop.progress(cfg.iters, state.step, cfg.progress and dist.is_main, "train t2m")
     net.train()
     while state.step < cfg.iters:
         step = state.step
         rng = loop.step_rng(cfg.seed, dist.rank, step)
-        pick = rng.integers(0, len(train.codes), size=cfg.batch)
+        pick = pick_items(rng, cfg.batch)
         cap = [train.captions[i][int(rng.integers(0, len(train.captions[i])))] for i in pick]
         inp, tgt = make_batch([train.codes[i] for i in pick], rng, vocab, block_size=t_cfg.block_size,
                               drop_p=cfg.drop_p, pkeep=cfg.pkeep, trim=True)

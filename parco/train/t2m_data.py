@@ -14,6 +14,11 @@ The loss is per part a cross-entropy over the 51 positions ignoring Pad, average
 per sample over its non-pad positions, then over the batch, then summed over parts.
 All randomness comes from the ``numpy.random.Generator`` passed in, so a training
 step is reproducible from (seed, step) alone, which is what makes resume exact.
+
+Which items make a batch (``item_picker``): the official draw is uniform over items (one per
+time-ranged caption plus one per clip), so short single-caption segments dominate; ``"tokens"``
+draws an item in proportion to its code count instead (a project option: long multi-phase clips
+are seen as often as their share of the motion).
 """
 from __future__ import annotations
 
@@ -22,6 +27,25 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+
+SAMPLE_WEIGHTS = ("uniform", "tokens")
+
+
+def item_picker(lengths, weight: str = "uniform"):
+    """``pick(rng, n)`` -> n item indices drawn with replacement: ``"uniform"`` (official; the same
+    draws as ``rng.integers(0, len(lengths), n)``) or ``"tokens"`` (P(item) proportional to its
+    code count ``lengths[i]``)."""
+    if weight not in SAMPLE_WEIGHTS:
+        raise ValueError(f"sample weight {weight!r}; expected one of {', '.join(SAMPLE_WEIGHTS)}")
+    lengths = np.asarray(lengths, dtype=np.float64)
+    if lengths.ndim != 1 or len(lengths) == 0 or (lengths <= 0).any():
+        raise ValueError("item_picker needs one positive length per item")
+    if weight == "uniform":
+        return lambda rng, n: rng.integers(0, len(lengths), size=n)
+    cdf = np.cumsum(lengths)
+    cdf /= cdf[-1]
+    return lambda rng, n: np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(lengths) - 1)
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,35 @@ import torch
 import torch.nn.functional as F
 
 from parco.train.loop import CSVLog, lr_at
-from parco.train.t2m_data import Vocab, build_target, drop_edge_token, make_batch, t2m_loss
+from parco.train.t2m_data import Vocab, build_target, drop_edge_token, item_picker, make_batch, t2m_loss
 
 V = Vocab(512)
+
+
+def test_uniform_item_draws_are_the_official_draws():
+    """A run without the option keeps its batches: the same draws as ``rng.integers`` from the same state."""
+    pick = item_picker([3, 50, 7, 12], "uniform")
+    got = pick(np.random.default_rng(5), 1000)
+    assert np.array_equal(got, np.random.default_rng(5).integers(0, 4, size=1000))
+
+
+def test_token_weighted_draws_follow_the_code_counts():
+    lengths = np.array([1, 4, 10, 35, 50])
+    counts = np.bincount(item_picker(lengths, "tokens")(np.random.default_rng(0), 200_000), minlength=5)
+    expected = 200_000 * lengths / lengths.sum()
+    assert counts.sum() == 200_000
+    # every item within 4 binomial standard deviations of its share; the 1-code item is still drawn
+    assert np.all(np.abs(counts - expected) < 4 * np.sqrt(expected * (1 - lengths / lengths.sum())))
+    assert counts[0] > 0
+
+
+def test_item_picker_refuses_unknown_weights_and_empty_items():
+    with pytest.raises(ValueError, match="expected one of uniform, tokens"):
+        item_picker([1, 2], "length")
+    with pytest.raises(ValueError, match="positive length"):
+        item_picker([3, 0], "tokens")
+    with pytest.raises(ValueError, match="positive length"):
+        item_picker([], "uniform")
 
 
 def test_vocab_ids_are_official():

@@ -83,6 +83,19 @@ def test_t2m_resume_repeats_uninterrupted_run(trained):
     assert [r["step"] for r in _rows(resumed / "train.csv")] == [r["step"] for r in _rows(straight / "train.csv")]
 
 
+def test_t2m_token_weighted_draws_resume_exactly_and_change_the_batches(trained):
+    root, data, _ = trained
+    cfg = lambda name, iters: T2MTrainConfig(**{**_t2m_cfg(root, data, name, iters).__dict__, "sample_weight": "tokens"})
+    straight = train_t2m(cfg("tw_straight", 20))
+    train_t2m(cfg("tw_resumed", 10))
+    resumed = train_t2m(cfg("tw_resumed", 20), resume=True)
+    uniform = train_t2m(_t2m_cfg(root, data, "tw_uniform", 20))
+    a, b, u = (load_bundle(r / "last").transformer.state_dict() for r in (straight, resumed, uniform))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], u[k]) for k in a)
+    assert '"sample_weight": "tokens"' in (straight / "train_config.json").read_text()
+
+
 def test_t2m_fine_tune_from_a_checkpoint_with_null_conditions(trained):
     """--init starts from the checkpoint's weights (its step-0 validation is the source's last one); the run
     records its --cond-drop so that guidance can be allowed; another model config is refused."""
