@@ -117,9 +117,11 @@ def _aggregate(scores: list[dict]) -> dict:
 
 def part_accuracy(classifier, clips: Sequence[LabelledClip], generate: Generate | None, *,
                   all_texts: bool = True, max_prompts: int | None = None, seed: int = 0,
-                  reconstruct: Callable[[np.ndarray], np.ndarray] | None = None) -> dict:
+                  reconstruct: Callable[[np.ndarray], np.ndarray] | None = None, per_prompt: bool = False) -> dict:
     """Part accuracy of generated motions (``generate``) or, with ``generate=None``, of the real clips
-    (passed through ``reconstruct`` when given, e.g. a VQ-VAE round trip: the tokeniser's ceiling)."""
+    (passed through ``reconstruct`` when given, e.g. a VQ-VAE round trip: the tokeniser's ceiling).
+    ``per_prompt``: also ``"per_prompt"``, one ``{"text", "parts": {part: right}, "extra": n}`` per prompt
+    in prompt order (``extra``: detected actions the clip's labels do not have on that part)."""
     rng = np.random.default_rng(seed)
     prompts = [(c, t) for c in clips for t in (c.texts if all_texts else c.texts[:1])]
     if max_prompts is not None and len(prompts) > max_prompts:
@@ -128,15 +130,18 @@ def part_accuracy(classifier, clips: Sequence[LabelledClip], generate: Generate 
         motions = [c.motion if reconstruct is None else reconstruct(c.motion) for c, _ in prompts]
     else:
         motions = generate([t for _, t in prompts], rng)
-    scores, examples = [], []
+    scores, examples, rows = [], [], []
     for (clip, text), motion in zip(prompts, motions):
         pred, exp = classifier.predict(motion), classifier.expected(clip.labels)
         s = score_sets(pred, exp)
         scores.append(s)
+        if per_prompt:
+            rows.append({"text": text, "parts": s["parts"],
+                         "extra": sum(len(pred.get(p, frozenset()) - exp.get(p, frozenset())) for p in PART_VALUES)})
         if len(examples) < 8 and not s["all_correct"]:
             examples.append({"text": text, "expected": {p: sorted(v) for p, v in exp.items() if v},
                              "detected": {p: sorted(v) for p, v in pred.items() if v}})
-    return _aggregate(scores) | {"failures": examples}
+    return _aggregate(scores) | {"failures": examples} | ({"per_prompt": rows} if per_prompt else {})
 
 
 def _side_dependent(exp: dict, exp_swap: dict) -> list[tuple[str, str]]:

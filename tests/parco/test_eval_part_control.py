@@ -69,6 +69,20 @@ def test_part_accuracy_of_a_side_blind_generator_drops(setup):
     assert blind["prompt_accuracy"] < good["prompt_accuracy"] - 0.3
 
 
+def test_per_prompt_rows_add_up_to_the_aggregate_and_count_extra_actions(setup):
+    root, clf, _ = setup
+    test = load_labelled_clips(root, "test")
+    for gen in (_text_driven(), _text_driven(side_override="left")):
+        r = part_accuracy(clf, test, gen, per_prompt=True)
+        rows = r["per_prompt"]
+        assert [x["text"] for x in rows] == [t for c in test for t in c.texts]
+        assert np.mean([v for x in rows for v in x["parts"].values()]) == pytest.approx(r["part_accuracy"])
+        assert "per_prompt" not in part_accuracy(clf, test, gen)
+    blind = rows    # the side-blind model puts every right-side action on the left: an extra action there
+    wrong = [x for x in blind if "right" in x["text"] and not x["parts"]["L_Arm"]]
+    assert wrong and all(x["extra"] >= 1 for x in wrong)
+
+
 def test_left_right_exchange_scores(setup):
     root, clf, _ = setup
     clips = load_labelled_clips(root, "test") + load_labelled_clips(root, "train")
