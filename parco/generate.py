@@ -4,7 +4,8 @@ Options: ``--seed N`` (categorical sampling is reproducible per seed), ``--lengt
 (seconds, 1-10; the End token is suppressed until then and the sample stops there),
 ``--checkpoint DIR`` (default: the embedded model), ``--text-feature FEAT.npy`` (a
 precomputed condition vector used instead of the text encoder), ``--greedy``, ``--top-k K``,
-``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``),
+``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``; default the
+checkpoint's recommended one, "any" when it names none),
 ``--guidance S`` (classifier-free guidance scale; default the checkpoint's recommended one, 1 = off),
 ``--candidates N`` (N samples in one batch, the best text match of the shipped corpus evaluator
 is kept; clips under 1 s last), ``--save-tokens TOKENS.npz`` (the sampled ids per part, official
@@ -40,7 +41,7 @@ def _since_process_start() -> float | None:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    from parco.model_zoo import PRODUCT_STOP, add_sampling_arguments
+    from parco.model_zoo import DEFAULT_STOP, add_sampling_arguments
 
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("text", help="motion description, e.g. \"a person waves with the right hand\"")
@@ -50,7 +51,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, metavar="DIR", help="checkpoint directory (default: embedded)")
     p.add_argument("--clip-dir", default=None, help="local CLIP ViT-B/32 directory for CLIP checkpoints")
     p.add_argument("--text-feature", default=None, metavar="FEAT.npy", help="precomputed condition (dim,)")
-    add_sampling_arguments(p, stop=PRODUCT_STOP)
+    add_sampling_arguments(p, stop=f"the checkpoint's recommended rule ({DEFAULT_STOP} when it names none)")
     p.add_argument("--candidates", type=int, default=1, metavar="N",
                    help="sample N motions in one batch and keep the one the shipped corpus evaluator matches best "
                         "with the text (clips under 1 s last; parco.pipeline.candidate_match). Default 1")
@@ -149,7 +150,9 @@ def main(args: argparse.Namespace) -> int:
                                                            "length": len(next(iter(gen.tokens.values())))})
     m = gen.motion
     scale = model.guidance(args.guidance)
-    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (f", guidance {scale:g}" if scale != 1.0 else "")
+    rule = model.stop_rule(args.stop)
+    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (f", guidance {scale:g}" if scale != 1.0 else "") \
+        + (f", stop {rule}" if rule != "any" else "")
     pick = (f", candidate {gen.candidate} of {args.candidates}, text match "
             + " / ".join(f"{x:.3f}" for x in gen.match)) if gen.candidate is not None else ""
     print(f"wrote {args.out}: {m.n_frames} frames, {m.duration_s:.1f} s at {m.fps:g} fps ({seed}{pick})")

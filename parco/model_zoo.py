@@ -30,9 +30,11 @@ DEFAULT_DIR = Path(__file__).resolve().parent / "assets" / "default"
 MAX_PROMPT_CHARS = 1000  # longer prompts are cut at a word boundary (with a warning)
 MIN_LENGTH_S, MAX_LENGTH_S = 1.0, 10.0
 FPS = {"humanml3d": 20.0, "kit": 12.5}
-# the product's stop rule (``parco generate``, ``parco run``, ``TextToMotion``); ``parco eval`` keeps the official
-# "any" (docs/results.md, "Session 3")
-PRODUCT_STOP = "any"
+# the sampler's stop rules (``parco.sampling.sample``); ``parco generate``, ``parco run`` and ``TextToMotion`` use the
+# checkpoint's recommended one (``extra["stop"]``, ``stop_rule``), DEFAULT_STOP (the official rule) when it names
+# none; ``parco eval`` keeps the official rule unless told (docs/results.md, "Session 3" and "Session 8")
+STOP_RULES = ("any", "mean")
+DEFAULT_STOP = "any"
 
 
 class PromptError(ParcoError):
@@ -84,15 +86,16 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
     return int(min(max(round(length_s * fps / rate), 1), max_tokens))
 
 
-def add_sampling_arguments(parser, stop: str = "any", guidance: str = "the checkpoint's") -> None:
-    """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group)."""
+def add_sampling_arguments(parser, guidance: str = "the checkpoint's", stop: str = "the checkpoint's") -> None:
+    """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group). ``--stop``
+    and ``--guidance`` default to None; ``guidance`` and ``stop`` say in the help what None means to the caller."""
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
     parser.add_argument("--top-k", type=int, default=None, help="categorical sampling from the k best ids only")
     parser.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
-    parser.add_argument("--stop", default=stop, choices=["any", "mean"],
+    parser.add_argument("--stop", default=None, choices=list(STOP_RULES),
                         help="stop rule: any (official: a sample ends when any part draws End) or mean (one End "
                              f"draw per step from the part-averaged End probability; parco.sampling.sample). "
-                             f"Default {stop}")
+                             f"Default: {stop}")
     parser.add_argument("--guidance", type=float, default=None, metavar="S",
                         help="classifier-free guidance scale (1 = off, the official sampler; needs a model trained "
                              f"with --cond-drop). Default: {guidance}")
@@ -126,6 +129,16 @@ def guidance_scale(extra: dict, guidance: float | None, name: str) -> float:
         raise PromptError(f"guidance {guidance:g} needs a model trained with null conditions (parco train t2m "
                           f"--cond-drop); {name or 'this checkpoint'} was not (use --guidance 1)")
     return float(guidance)
+
+
+def stop_rule(extra: dict, stop: str | None) -> str:
+    """The stop rule to sample with: ``stop``, or the checkpoint's recommended one (``extra["stop"]``, set when a
+    model is shipped; ``DEFAULT_STOP``, the official rule, when absent). ``PromptError`` for an unknown rule."""
+    rule = stop if stop is not None else str(extra.get("stop", DEFAULT_STOP))
+    if rule not in STOP_RULES:
+        source = "--stop" if stop is not None else 'the checkpoint\'s extra["stop"]'
+        raise PromptError(f"{source} is {rule!r}; expected one of {', '.join(STOP_RULES)}")
+    return rule
 
 
 def fresh_seed() -> int:
@@ -180,23 +193,28 @@ class TextToMotion:
         """The guidance scale a call with ``guidance`` samples with (None: the checkpoint's recommended one)."""
         return guidance_scale(self.ckpt.extra or {}, guidance, self.name)
 
+    def stop_rule(self, stop: str | None = None) -> str:
+        """The stop rule a call with ``stop`` samples with (None: the checkpoint's recommended one)."""
+        return stop_rule(self.ckpt.extra or {}, stop)
+
     def generate(self, text: str, *, seed: int | None = None, length_s: float | None = None,
-                 stop: str = PRODUCT_STOP) -> object:
+                 stop: str | None = None) -> object:
         """Prompt -> ``HumanMotion`` (categorical sampling, reproducible for a given seed)."""
         return self.generate_full(text, seed=seed, length_s=length_s, stop=stop).motion
 
     def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, greedy: bool = False,
-                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP,
+                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str | None = None,
                       guidance: float | None = None) -> Generation:
         """One sample of ``text`` (or of the condition vector ``cond``, the text then only labels it) with
-        tokens, seed and a timing split. Options as for ``parco.sampling.sample``; ``guidance=None`` is the
-        checkpoint's recommended scale (``guidance``)."""
+        tokens, seed and a timing split. Options as for ``parco.sampling.sample``; ``guidance=None`` and
+        ``stop=None`` are the checkpoint's recommended scale and stop rule (``guidance``, ``stop_rule``)."""
         import torch
 
         text, warning = clean_prompt(text) if cond is None else (str(text or ""), None)
         if warning:
             warnings.warn(warning, stacklevel=2)
         n_tok, scale = self._length_and_scale(length_s, guidance)
+        stop = self.stop_rule(stop)
         timings = {}
         t0 = time.perf_counter()
         if cond is None:
@@ -212,13 +230,13 @@ class TextToMotion:
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
-        motion = self._decode(ids, text, seed, scale)
+        motion = self._decode(ids, text, seed, scale, stop)
         timings["decode_s"] = time.perf_counter() - t0
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
         return Generation(motion, tokens, seed, timings)
 
     def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
-                       top_k: int | None = None, temperature: float = 1.0, stop: str = PRODUCT_STOP,
+                       top_k: int | None = None, temperature: float = 1.0, stop: str | None = None,
                        guidance: float | None = None) -> list:
         """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
         reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream).
@@ -229,11 +247,12 @@ class TextToMotion:
         if warning:
             warnings.warn(warning, stacklevel=2)
         n_tok, scale = self._length_and_scale(length_s, guidance)
+        stop = self.stop_rule(stop)
         res, seed = self._sample(self.condition(text).repeat(n, 1), n_tok, scale, seed, greedy=False, top_k=top_k,
                                  temperature=temperature, stop=stop)
         out = []
         for b in range(n):
-            m = self._decode(res.decode_ids(b), text, seed, scale)
+            m = self._decode(res.decode_ids(b), text, seed, scale, stop)
             out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
         return out
 
@@ -259,7 +278,7 @@ class TextToMotion:
                          min_tokens=n_tok or 0, **options)
         return res, (None if greedy else seed)
 
-    def _decode(self, ids, text: str, seed, guidance: float = 1.0):
+    def _decode(self, ids, text: str, seed, guidance: float = 1.0, stop: str = DEFAULT_STOP):
         import torch
 
         from parco.features import decode
@@ -273,7 +292,8 @@ class TextToMotion:
         joints = decode(feats, self.dataset)
         skeleton = "smpl22" if self.dataset == "humanml3d" else "mmm21"
         source = (f"parco generate ({self.name or 'checkpoint'}, " + (f"seed {seed}" if seed is not None else "greedy")
-                  + (f", guidance {guidance:g})" if guidance != 1.0 else ")"))
+                  + (f", guidance {guidance:g}" if guidance != 1.0 else "")
+                  + (f", stop {stop}" if stop != DEFAULT_STOP else "") + ")")
         return HumanMotion(joints=joints, fps=self.fps, skeleton=skeleton, text=text, features=feats, source=source)
 
 

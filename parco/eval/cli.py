@@ -53,7 +53,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER), help="part classifier (.safetensors)")
     g = p.add_argument_group("sampling of the generated motions (default: the official protocol, categorical, "
                              "temperature 1, no top-k, a sample stops when any part draws End)")
-    add_sampling_arguments(g, guidance="1 (official)")
+    add_sampling_arguments(g, guidance="1 (official)", stop="any (official)")
     g.add_argument("--rerank", type=int, default=1, metavar="N",
                    help="part control only: N candidates per prompt, the one the product pipeline keeps "
                         "(parco.pipeline.select_candidate with the corpus evaluator's text match)")
@@ -151,20 +151,28 @@ def sampling_options(args) -> dict:
     if args.rerank < 1:
         raise ParcoError(f"--rerank must be >= 1 (1 = no reranking), got {args.rerank}")
     return {"greedy": bool(args.greedy), "top_k": args.top_k, "temperature": float(args.temperature),
-            "stop": args.stop, "guidance": 1.0 if args.guidance is None else float(args.guidance)}
+            "stop": args.stop or "any", "guidance": 1.0 if args.guidance is None else float(args.guidance)}
 
 
-def guidance_note(bundle, guidance: float | None, name) -> str | None:
-    """The line that says eval samples below the guidance the checkpoint recommends (None when it does not)."""
-    from parco.model_zoo import guidance_scale
+def sampling_note(bundle, guidance: float | None, stop: str | None, name) -> str | None:
+    """The line that says eval samples with the official guidance 1 or stop rule "any" where the checkpoint
+    recommends another (flags left at their defaults only; None when nothing differs)."""
+    from parco.model_zoo import guidance_scale, stop_rule
 
-    if bundle is None or bundle.transformer is None or guidance is not None:
+    if bundle is None or bundle.transformer is None:
         return None
-    recommended = guidance_scale(bundle.extra or {}, None, name)   # the checkpoint's own scale
-    if recommended == 1.0:
+    extra = bundle.extra or {}
+    official, recommended = [], []
+    if guidance is None and (scale := guidance_scale(extra, None, name)) != 1.0:   # the checkpoint's own scale
+        official.append("guidance 1")
+        recommended.append(f"--guidance {scale:g}")
+    if stop is None and (rule := stop_rule(extra, None)) != "any":
+        official.append("stop rule any")
+        recommended.append(f"--stop {rule}")
+    if not official:
         return None
-    return (f"note: sampling at guidance 1 (the official protocol); {name} recommends --guidance {recommended:g}, "
-            "which `parco generate` and `parco run` use: pass it to measure those")
+    return (f"note: sampling with {' and '.join(official)} (the official protocol); {name} recommends "
+            f"{' '.join(recommended)}, which `parco generate` and `parco run` use: pass it to measure those")
 
 
 def main(args) -> int:
@@ -193,7 +201,7 @@ def _main(args) -> int:
     wanted = {"real", "vq", "model"} if args.source == "auto" else set(args.source.split(","))
     needs_model = bool(wanted & {"vq", "model"}) or args.part_accuracy or args.left_right
     bundle = load_bundle(args.checkpoint) if needs_model else None
-    if note := guidance_note(bundle, args.guidance, args.checkpoint):
+    if note := sampling_note(bundle, args.guidance, args.stop, args.checkpoint):
         log(note)
     results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator, "sampling": sampling_options(args)}
     sources = _sources(args, bundle) if args.source != "none" else []

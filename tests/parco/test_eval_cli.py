@@ -165,15 +165,20 @@ def test_reranked_generator_keeps_the_pick_of_select_candidate(world):
 
 
 def test_eval_notes_when_it_samples_below_the_checkpoints_recommended_guidance(world):
-    from parco.eval.cli import guidance_note
+    from parco.eval.cli import sampling_note
     from parco.train.ckpt import load_bundle
 
     _, _, ckpt = world
     plain = load_bundle(ckpt)
     guided = load_bundle(ckpt)
     guided.extra = {"guidance": 2.5, "cond_drop": 0.1}
-    assert "recommends --guidance 2.5" in guidance_note(guided, None, "ck")
-    assert guidance_note(guided, 2.5, "ck") is None and guidance_note(guided, 1.0, "ck") is None
-    assert guidance_note(plain, None, "ck") is None and guidance_note(None, None, "ck") is None
+    assert "recommends --guidance 2.5," in sampling_note(guided, None, None, "ck")
+    assert sampling_note(guided, 2.5, None, "ck") is None and sampling_note(guided, 1.0, None, "ck") is None
+    assert sampling_note(plain, None, None, "ck") is None and sampling_note(None, None, None, "ck") is None
+    guided.extra |= {"stop": "mean"}
+    note = sampling_note(guided, None, None, "ck")
+    assert "guidance 1 and stop rule any" in note and "recommends --guidance 2.5 --stop mean," in note
+    assert "recommends --stop mean," in sampling_note(guided, 2.5, None, "ck")
+    assert sampling_note(guided, 2.5, "any", "ck") is None      # both given: nothing to say
     guided.transformer = None   # a VQ-only checkpoint samples nothing
-    assert guidance_note(guided, None, "ck") is None
+    assert sampling_note(guided, None, None, "ck") is None
