@@ -10,7 +10,7 @@ Seeds and prompts are the same in every row, so rows compare side by side (model
 uses this, not the val loss: docs/results.md, "Session 7").
 
     python benchmarks/part_control.py --dataset /tmp/emb/corpus [--checkpoint A B ...] \\
-        [--guidance 2.5,4] [--seeds 0,1,2] [--prompts 400] [--left-right 100] [-o rows.json]
+        [--guidance 2.5,4] [--stop any,mean] [--seeds 0,1,2] [--prompts 400] [--left-right 100] [-o rows.json]
 """
 from __future__ import annotations
 
@@ -44,8 +44,8 @@ def by_phase(rows: list[dict]) -> dict[int, dict]:
     return out
 
 
-def measure(ckpt: str, scales: list[float], seeds: list[int], dataset: str, n_prompts: int, n_lr: int,
-            classifier: str, log) -> list[dict]:
+def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], dataset: str, n_prompts: int,
+            n_lr: int, classifier: str, log) -> list[dict]:
     import torch
 
     from parco.eval import part_control as PC
@@ -59,11 +59,11 @@ def measure(ckpt: str, scales: list[float], seeds: list[int], dataset: str, n_pr
     held = [c for c in test if c.heldout] or test
     pool = test + (PC.load_labelled_clips(dataset, "val") if (Path(dataset) / "val.txt").is_file() else [])
     encoder, rows = None, []
-    for g in scales:
-        row = {"checkpoint": ckpt, "guidance": g, "seeds": seeds, "part_accuracy": [], "left_right": [],
+    for g, stop in [(g, stop) for g in scales for stop in stops]:
+        row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "seeds": seeds, "part_accuracy": [], "left_right": [],
                "left_right_swapped": [], "left_right_side": [], "per_part": [], "per_prompt": []}
         for seed in seeds:
-            gen = CheckpointGenerator(bundle, encoder=encoder, guidance=g)
+            gen = CheckpointGenerator(bundle, encoder=encoder, guidance=g, stop=stop)
             encoder = gen.encoder
             t0 = time.time()
             pa = PC.part_accuracy(clf, held, gen.generate, seed=seed, max_prompts=n_prompts, per_prompt=True)
@@ -75,7 +75,7 @@ def measure(ckpt: str, scales: list[float], seeds: list[int], dataset: str, n_pr
                 row["left_right"].append(lr["success"])
                 row["left_right_swapped"].append(lr["success_swapped_only"])
                 row["left_right_side"].append(lr["success_side_only"])
-            log(f"{ckpt} guidance {g} seed {seed}: part accuracy {pa['part_accuracy']:.3f}"
+            log(f"{ckpt} guidance {g} stop {stop} seed {seed}: part accuracy {pa['part_accuracy']:.3f}"
                 + (f", left-right {row['left_right'][-1]:.2f}" if n_lr else "") + f" ({time.time() - t0:.0f} s)")
         row["phases"] = by_phase(row.pop("per_prompt"))
         row["per_part"] = {p: float(np.mean([d[p] for d in row["per_part"]])) for p in row["per_part"][0]}
@@ -87,13 +87,13 @@ def table(rows: list[dict]) -> str:
     def cell(xs, fmt):
         return (" / ".join(fmt.format(x) for x in xs) + " = " + fmt.format(np.mean(xs))) if xs else "-"
 
-    lines = ["| checkpoint | guidance | held-out part accuracy (per seed = mean) | left-right strict | swapped only "
+    lines = ["| checkpoint | guidance | stop | held-out part accuracy (per seed = mean) | left-right strict | swapped only "
              "| side only | Root / R_Leg / L_Leg / Backbone / R_Arm / L_Arm | 1- / 2- / 3-phase prompts (extra actions) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pp = " / ".join(f"{v:.2f}" for v in r["per_part"].values())
         ph = " / ".join(f"{d['part_accuracy']:.3f} ({d['extra_per_prompt']:.2f})" for d in r["phases"].values())
-        lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {cell(r['part_accuracy'], '{:.3f}')} | "
+        lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {r['stop']} | {cell(r['part_accuracy'], '{:.3f}')} | "
                      f"{cell(r['left_right'], '{:.2f}')} | {cell(r['left_right_swapped'], '{:.2f}')} | "
                      f"{cell(r['left_right_side'], '{:.2f}')} | {pp} | {ph} |")
     return "\n".join(lines)
@@ -106,19 +106,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", nargs="+", default=["parco/assets/default"])
     ap.add_argument("--dataset", required=True, help="a corpus folder with labels and a held-out list")
     ap.add_argument("--guidance", type=_floats, default=[2.5], help="comma-separated scales (default 2.5)")
+    ap.add_argument("--stop", type=lambda v: v.split(","), default=["any"],
+                    help="comma-separated stop rules, any (official, default) and/or mean")
     ap.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
     ap.add_argument("--prompts", type=int, default=400, help="held-out prompts per seed (default 400)")
     ap.add_argument("--left-right", type=int, default=100, help="left-right pairs per seed (0 = skip; default 100)")
     ap.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER))
     ap.add_argument("-o", "--output", type=Path, default=None, help="write the rows as JSON")
     args = ap.parse_args(argv)
+    if bad := [x for x in args.stop if x not in ("any", "mean")]:
+        print(f"part_control: --stop {','.join(bad)}: expected any and/or mean", file=sys.stderr)
+        return 2
     if not (Path(args.dataset) / "test.txt").is_file():
         print(f"part_control: --dataset {args.dataset} has no test.txt; expected a corpus folder "
               "(parco corpus build DIR)", file=sys.stderr)
         return 2
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     rows = [r for ck in args.checkpoint
-            for r in measure(ck, args.guidance, args.seeds, args.dataset, args.prompts, args.left_right,
+            for r in measure(ck, args.guidance, args.stop, args.seeds, args.dataset, args.prompts, args.left_right,
                              args.classifier, log)]
     print(table(rows))
     if args.output:
