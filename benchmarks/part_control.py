@@ -57,14 +57,14 @@ def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], 
     bundle = load_bundle(ckpt)
     test = PC.load_labelled_clips(dataset, "test")
     held = [c for c in test if c.heldout] or test
-    pool = test + (PC.load_labelled_clips(dataset, "val") if (Path(dataset) / "val.txt").is_file() else [])
+    pool = PC.left_right_pool(dataset, test)
     encoder, rows = None, []
     for g, stop in [(g, stop) for g in scales for stop in stops]:
         row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "seeds": seeds, "part_accuracy": [], "left_right": [],
                "left_right_swapped": [], "left_right_side": [], "per_part": [], "per_prompt": []}
+        gen = CheckpointGenerator(bundle, encoder=encoder, guidance=g, stop=stop)
+        encoder = gen.encoder
         for seed in seeds:
-            gen = CheckpointGenerator(bundle, encoder=encoder, guidance=g, stop=stop)
-            encoder = gen.encoder
             t0 = time.time()
             pa = PC.part_accuracy(clf, held, gen.generate, seed=seed, max_prompts=n_prompts, per_prompt=True)
             row["part_accuracy"].append(pa["part_accuracy"])
@@ -101,6 +101,7 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from parco.eval.assets import DEFAULT_CLASSIFIER
+    from parco.model_zoo import STOP_RULES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", nargs="+", default=["parco/assets/default"])
@@ -114,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER))
     ap.add_argument("-o", "--output", type=Path, default=None, help="write the rows as JSON")
     args = ap.parse_args(argv)
-    if bad := [x for x in args.stop if x not in ("any", "mean")]:
-        print(f"part_control: --stop {','.join(bad)}: expected any and/or mean", file=sys.stderr)
+    if bad := [x for x in args.stop if x not in STOP_RULES]:
+        print(f"part_control: --stop {','.join(bad)}: expected one or more of {', '.join(STOP_RULES)}", file=sys.stderr)
         return 2
     if not (Path(args.dataset) / "test.txt").is_file():
         print(f"part_control: --dataset {args.dataset} has no test.txt; expected a corpus folder "

@@ -259,8 +259,7 @@ def _part_control(args, bundle, log) -> dict:
                   f"{r['active_part_accuracy']:.3f}, whole prompts {r['prompt_accuracy']:.3f}, "
                   f"action recall {r['action_recall']:.3f} ({r['prompts']} prompts, {time.time() - t0:.0f} s)")
     if args.left_right:
-        pool = test + PC.load_labelled_clips(args.dataset, "val", args.dataset_kind) \
-            if (Path(args.dataset) / "val.txt").is_file() else test
+        pool = PC.left_right_pool(args.dataset, test, args.dataset_kind)
         r = PC.left_right_exchange(clf, pool, gen.generate, n_prompts=args.left_right, seed=args.seed)
         out["left_right"] = r
         print(f"left-right exchange: {r['success']:.3f} both prompts right, {r['success_swapped_only']:.3f} "

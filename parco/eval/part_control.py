@@ -153,6 +153,12 @@ def _busy_lateral(sets: dict, root_actions: frozenset) -> frozenset:
     return frozenset(p for p in LATERAL_PARTS if sets.get(p, frozenset()) - root_actions)
 
 
+def left_right_pool(root: str | Path, test: Sequence[LabelledClip], dataset: str = "humanml3d") -> list[LabelledClip]:
+    """The clips the left-right exchange draws its prompts from: the test clips, plus the val clips when the
+    dataset has a val split."""
+    return list(test) + (load_labelled_clips(root, "val", dataset) if (Path(root) / "val.txt").is_file() else [])
+
+
 def lr_candidates(classifier, clips: Sequence[LabelledClip]) -> list[tuple[str, LabelledClip]]:
     """(prompt, clip) pairs that name a side and whose expected actions change under mirroring."""
     out = []
