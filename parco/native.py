@@ -1,8 +1,9 @@
 """Native decode kernels for ``parco.sampling`` (the C source is ``parco/native_decode.c``).
 
 At first use the source is compiled by gcc (``-O3 -march=native``, AVX-512; bf16 kernels where the
-CPU has AVX512-BF16, int8 kernels where it has AVX512-VNNI) into ``$XDG_CACHE_HOME/parco_bridge/native/decode_<key>.so`` (``key``: a
-hash of source, flags, compiler version and CPU flags; ``parco.cbuild`` builds it atomically)
+CPU has AVX512-BF16, int8 kernels where it has AVX512-VNNI; nothing is compiled on a CPU without
+AVX-512F) into ``$XDG_CACHE_HOME/parco_bridge/native/decode_<key>.so`` (``key``: a hash of source,
+flags, compiler version and CPU flags; ``parco.cbuild`` builds it atomically)
 and loaded with ctypes; later processes load the cached file. Without a compiler, on another
 CPU, or when gcc fails, one warning names the reason and the sampler keeps its torch path;
 ``status()`` says which. ``PARCO_NATIVE=0`` never builds (torch path); ``PARCO_NATIVE_CACHE``
@@ -65,6 +66,15 @@ def _cpu_id() -> str:
         return f"{platform.machine()} {platform.processor()}"
 
 
+def cpu_has_avx512() -> bool:
+    """Whether this CPU has AVX-512F, which every kernel needs (read from /proc/cpuinfo; off Linux: False)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(ln.startswith("flags") and "avx512f" in ln.split() for ln in f)
+    except OSError:
+        return False
+
+
 def _compiler_id(cc: str) -> str:
     try:
         return subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout.split("\n")[0]
@@ -87,6 +97,8 @@ def _build() -> tuple["Kernels | None", str]:
     flags = _flags()
     if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
         return None, f"not built on {platform.system()} {platform.machine()} (x86-64 Linux only)"
+    if not cpu_has_avx512():
+        return None, "not built: this CPU has no AVX-512F (the kernels need it)"
     cc = cbuild.find_compiler()
     if cc is None:
         return None, "no C compiler on PATH (set CC or install gcc)"

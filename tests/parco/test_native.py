@@ -108,8 +108,11 @@ def test_a_build_is_compiled_once_then_loaded_from_the_cache(kernels, fresh_stat
     assert native.kernels() is not None and native.status().startswith("cached")
 
 
-@pytest.mark.parametrize("how", ["off", "no compiler", "broken compiler"])
+@pytest.mark.parametrize("how", ["off", "no compiler", "broken compiler", "no AVX-512"])
 def test_without_kernels_the_sampler_runs_the_torch_path(fresh_state, monkeypatch, caplog, how):
+    if (how == "no AVX-512") == native.cpu_has_avx512():
+        pytest.skip("this CPU " + ("has AVX-512F" if native.cpu_has_avx512() else
+                                   "has no AVX-512F, so no compiler is looked for or run"))
     if how == "off":
         monkeypatch.setenv(native.NATIVE_ENV, "0")
     elif how == "no compiler":
@@ -124,7 +127,8 @@ def test_without_kernels_the_sampler_runs_the_torch_path(fresh_state, monkeypatc
         sample(model, cond, max_tokens=6)
     assert native.kernels() is None
     status = native.status()
-    assert {"off": "off", "no compiler": "no C compiler", "broken compiler": "compile failed"}[how] in status
+    assert {"off": "off", "no compiler": "no C compiler", "broken compiler": "compile failed",
+            "no AVX-512": "no AVX-512F"}[how] in status
     warned = [r for r in caplog.records if r.name == "parco.native"]
     assert len(warned) == (0 if how == "off" else 1) and all("torch path" in r.getMessage() for r in warned)
     assert not list(fresh_state.iterdir())                            # nothing half-written
