@@ -32,7 +32,7 @@ import numpy as np
 
 from parco.eval.part_labels import (LATERAL_PARTS, PART_VALUES, PartLabels, labels_path, load_labels, mirror_labels,
                                     slice_labels, swap_left_right)
-from parco.eval.testset import FPS, TestItem, load_test_items
+from parco.eval.testset import load_test_items
 
 Generate = Callable[[Sequence[str], np.random.Generator], list]  # texts -> raw (T, D) features
 
