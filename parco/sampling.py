@@ -84,7 +84,10 @@ AVX512-BF16 or int8 without AVX512-VNNI (one warning each), per-part layout, dro
 split a 0.3-4 MB matrix), so the parts of every layer are split over
 ``torch.get_num_threads()`` Python threads (stacked layout: contiguous part slices, one
 batched op per slice), each running its ops with one intra-op thread
-(the ops and the native kernels' ctypes calls release the GIL); same ops, same results.
+(the ops and the native kernels' ctypes calls release the GIL); the same ops, so the same bits for
+the native kernels; torch's batched ops over a slice of the parts may round the last float bits
+differently from one op over all six (not on the AVX-512 machines; up to 5e-7 of float32 logits on an
+AVX2-only AMD EPYC, which can flip only a near-tie).
 ``torch.get_num_threads()`` is restored
 afterwards. Not with dropout on (the masks would be drawn in thread order), and not for
 torch int8 steps of fewer than 8 rows (one thread is faster there). A native step's slices meet
@@ -501,7 +504,8 @@ class DecodePlan:
 # On the CPU one small matmul runs on one core (MKL does not split a 0.3-4 MB matrix-vector
 # product), so a B = 1 step would stream the weights through one core. Inside ``sample`` the
 # parts of every layer are split over ``torch.get_num_threads()`` Python threads (the ops release
-# the GIL), each running its ops single-threaded: same ops, same results, all cores reading.
+# the GIL), each running its ops single-threaded: the same ops (see the module docstring on the
+# last bits), all cores reading.
 _LOCAL = threading.local()
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()

@@ -11,6 +11,8 @@ from parco import native
 from parco.sampling import OFFICIAL_EMPTY_CODE, decode_plan, per_part_layout, resolve_backend, sample
 from parco.transformer import ParCoTransformer
 
+from decisions import assert_same_decisions
+
 COND = 8
 BACKENDS = ["torch", "native"]   # native: the C kernels of parco.native (skipped where they do not build)
 
@@ -229,12 +231,18 @@ def test_stacked_plan_equals_the_per_part_plan(model, precision, backend):
         per_part = sample(model, cond, precision=precision, return_logits=True, backend=backend)
     assert decode_plan(model, precision, backend).stacked
     assert len(set(stacked.lengths.tolist())) > 1
-    assert torch.equal(stacked.tokens, per_part.tokens) and torch.equal(stacked.lengths, per_part.lengths)
     # float32 rounding of a different summation order, relative to the logit scale (|logit| up to ~6
     # with these sharpened weights, 50 steps); bf16 rounds its matmul outputs to bfloat16
     scale = float(per_part.logits.abs().max())
-    tol = 1e-5 * scale if precision == "fp32" else 2e-3 * scale
-    torch.testing.assert_close(stacked.logits, per_part.logits, atol=tol, rtol=0)
+    if precision == "fp32":
+        assert torch.equal(stacked.tokens, per_part.tokens) and torch.equal(stacked.lengths, per_part.lengths)
+        torch.testing.assert_close(stacked.logits, per_part.logits, atol=1e-5 * scale, rtol=0)
+    else:
+        # another summation order rounds to other bfloat16 values (2^-8 relative): on the AVX-512 machines the
+        # two layouts agreed within 2e-3 of the scale; on an AVX2-only AMD EPYC by up to 5e-3 (0.03 at step 31 of
+        # 50), and one sample of five took the other side of a near-tie (margin 0.003) at step 33. The
+        # decisions up to a sample's first difference must be the same (tests/parco/decisions.py).
+        assert_same_decisions(stacked, per_part, 8e-3 * scale, min_identical=4)
 
 
 @pytest.mark.parametrize("precision, backend", [("bf16", "torch"), ("fp32", "native")])
