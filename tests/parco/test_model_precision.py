@@ -110,7 +110,7 @@ def test_part_parallel_threads_give_the_single_thread_results(backend):
             assert torch.get_num_threads() == threads              # restored after sampling
         for threads in (2, 3):
             for a, b in zip(results[1], results[threads]):
-                if backend == "native" or a.logits is None:   # the native slices compute each part alone
+                if backend == "native" or a.logits is None:   # native: bit-identical across thread splits
                     assert torch.equal(a.tokens, b.tokens) and torch.equal(a.lengths, b.lengths)
                     if a.logits is not None:
                         assert torch.equal(a.logits, b.logits)
