@@ -56,23 +56,24 @@ def cache_dir() -> Path:
     return Path(env) if env else cbuild.cache_root() / "native"
 
 
-def _cpu_id() -> str:
-    """The CPU's model and feature flags (``-march=native`` builds for exactly these)."""
+def _cpuinfo() -> list[str] | None:
+    """The "model name" and "flags" lines of /proc/cpuinfo (None where it cannot be read)."""
     try:
         with open("/proc/cpuinfo") as f:
-            lines = [ln for ln in f if ln.startswith(("model name", "flags"))]
-        return "".join(sorted(set(lines)))
+            return [ln for ln in f if ln.startswith(("model name", "flags"))]
     except OSError:
-        return f"{platform.machine()} {platform.processor()}"
+        return None
+
+
+def _cpu_id() -> str:
+    """The CPU's model and feature flags (``-march=native`` builds for exactly these)."""
+    lines = _cpuinfo()
+    return "".join(sorted(set(lines))) if lines is not None else f"{platform.machine()} {platform.processor()}"
 
 
 def cpu_has_avx512() -> bool:
     """Whether this CPU has AVX-512F, which every kernel needs (read from /proc/cpuinfo; off Linux: False)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return any(ln.startswith("flags") and "avx512f" in ln.split() for ln in f)
-    except OSError:
-        return False
+    return any(ln.startswith("flags") and "avx512f" in ln.split() for ln in _cpuinfo() or [])
 
 
 def _compiler_id(cc: str) -> str:

@@ -110,7 +110,7 @@ def test_a_build_is_compiled_once_then_loaded_from_the_cache(kernels, fresh_stat
 
 @pytest.mark.parametrize("how", ["off", "no compiler", "broken compiler", "no AVX-512"])
 def test_without_kernels_the_sampler_runs_the_torch_path(fresh_state, monkeypatch, caplog, how):
-    if (how == "no AVX-512") == native.cpu_has_avx512():
+    if how != "off" and (how == "no AVX-512") == native.cpu_has_avx512():   # "off" is checked first everywhere
         pytest.skip("this CPU " + ("has AVX-512F" if native.cpu_has_avx512() else
                                    "has no AVX-512F, so no compiler is looked for or run"))
     if how == "off":
