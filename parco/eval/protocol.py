@@ -104,7 +104,8 @@ def pad_batch(motions: Sequence[np.ndarray], mean: np.ndarray, std: np.ndarray) 
     return out, lengths
 
 
-def _embed(evaluator: Evaluator, motions: Sequence[np.ndarray]) -> np.ndarray:
+def embed_raw(evaluator: Evaluator, motions: Sequence[np.ndarray]) -> np.ndarray:
+    """Evaluator embeddings (B, E) of raw (T_i, D) motions (cropped to 196 frames, normalised, padded)."""
     padded, lengths = pad_batch(motions, evaluator.mean, evaluator.std)
     return evaluator.embed_motions(padded, lengths)
 
@@ -132,13 +133,13 @@ def run_replication(evaluator: Evaluator, items: Sequence[TestItem], source: Mot
         draws = [it.draw(rng) for it in batch]
         captions, crops = [d[0] for d in draws], [d[1] for d in draws]
         texts.append(evaluator.embed_texts(captions))
-        gts.append(_embed(evaluator, crops))
-        gens.append(_embed(evaluator, source(captions, crops, batch, rng)))
+        gts.append(embed_raw(evaluator, crops))
+        gens.append(embed_raw(evaluator, source(captions, crops, batch, rng)))
         if with_mm and mm_left > 0:
             k = min(mm_left, len(batch))
             reps = [gens[-1][:k]]
             for _ in range(cfg.mm_generations - 1):
-                reps.append(_embed(evaluator, source(captions[:k], crops[:k], batch[:k], rng)))
+                reps.append(embed_raw(evaluator, source(captions[:k], crops[:k], batch[:k], rng)))
             mm.append(np.stack(reps, axis=1))  # (k, generations, E)
             mm_left -= k
         if progress:

@@ -94,24 +94,27 @@ class CheckpointGenerator(_BundleMixin):
         self.guidance = guidance_scale(bundle.extra or {}, guidance, "the evaluated checkpoint")
 
     @torch.no_grad()
-    def generate(self, texts: Sequence[str], rng: np.random.Generator) -> list[np.ndarray]:
+    def generate(self, texts: Sequence[str], rng: np.random.Generator, tokens: int | None = None) -> list[np.ndarray]:
+        """Raw features of one sample per text; ``tokens``: every sample has exactly that many tokens
+        (4 frames each; End masked before it) instead of the length the model chooses."""
         out: list[np.ndarray] = []
         for s in range(0, len(texts), self.batch):
             chunk = list(texts[s:s + self.batch])
-            res = self.sample(chunk, rng)
+            res = self.sample(chunk, rng, tokens=tokens)
             out += [self._decode(res.decode_ids(b)) for b in range(len(chunk))]
         return out
 
     @torch.no_grad()
-    def sample(self, texts: Sequence[str], rng: np.random.Generator, repeat: int = 1):
+    def sample(self, texts: Sequence[str], rng: np.random.Generator, repeat: int = 1, tokens: int | None = None):
         """One ``parco.sampling.sample`` call with this generator's settings: ``repeat`` samples of each text
-        (rows in text order), categorical draws seeded from ``rng``."""
+        (rows in text order), categorical draws seeded from ``rng``; ``tokens``: a fixed length in tokens."""
         from parco.sampling import sample
 
         cond = torch.as_tensor(self.encoder.encode(list(texts)), dtype=torch.float32).repeat_interleave(repeat, 0)
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
+        fixed = {} if tokens is None else {"min_tokens": int(tokens), "max_tokens": int(tokens)}
         return sample(self.trans, cond, greedy=self.greedy, top_k=self.top_k, temperature=self.temperature,
-                      generator=gen, stop=self.stop, guidance=self.guidance)
+                      generator=gen, stop=self.stop, guidance=self.guidance, **fixed)
 
 
 class RerankedGenerator:

@@ -82,11 +82,42 @@ def _model_source(world):
     rng = np.random.default_rng(0)
     motions = gen.generate(["a person waves the left arm"] * 3, rng)
     assert all(m.ndim == 2 and m.shape[1] == 263 and len(m) % 4 == 0 for m in motions)
+    assert [len(m) for m in gen.generate(["a person waves the left arm"] * 3, rng, tokens=5)] == [20] * 3
     ev, _ = train_corpus_evaluator(load_test_items(root, "train"), np.load(root / "Mean.npy"),
                                    np.load(root / "Std.npy"), steps=5, batch=16, hidden=16, emb_dim=16, word_dim=8)
     rep = evaluate(ev, load_test_items(root, "test"), ModelSource(gen),
                    ProtocolConfig(replications=1, mm_replications=1, mm_generations=3))
     assert rep.summary()["mmodality"].n == 1 and np.isfinite(rep.summary()["fid"].mean)
+
+
+def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
+    """benchmarks/fid_breakdown.py's run: its terms add up to its FIDs, the fixed-length row has the ground-truth
+    crops' lengths, the table prints every row."""
+    import importlib.util
+    from pathlib import Path
+
+    from parco.eval.corpus_evaluator import train_corpus_evaluator
+    from parco.eval.sources import CheckpointGenerator, VQReconSource, load_bundle
+    from parco.eval.testset import load_test_items
+
+    tmp, root, ckpt = world
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "fid_breakdown.py"
+    spec = importlib.util.spec_from_file_location("fid_breakdown", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    bundle = load_bundle(ckpt)
+    ev, _ = train_corpus_evaluator(load_test_items(root, "train"), np.load(root / "Mean.npy"),
+                                   np.load(root / "Std.npy"), steps=3, batch=16, hidden=16, emb_dim=16, word_dim=8)
+    reps = bench.run(ev, load_test_items(root, "test"), VQReconSource(bundle),
+                     CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8), replications=1)
+    rep = reps[0]
+    for name in bench.ROWS:
+        row = rep[name]
+        assert row["fid"] == pytest.approx(row["mean_term"] + row["cov_term"], rel=1e-9, abs=1e-12)
+    fixed = rep["generated (ground-truth length)"]
+    assert fixed["frames_mean"] == pytest.approx(rep["ground truth"]["frames_mean"])
+    assert fixed["frames_corr_gt"] == pytest.approx(1.0)
+    assert all(name in bench.table(reps) for name in bench.ROWS)
 
 
 def test_bad_evaluator_spec_is_one_line_error(world, capsys):

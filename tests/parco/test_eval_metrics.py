@@ -69,6 +69,18 @@ def test_fid_of_sampled_shifted_gaussians_converges():
     assert M.fid(x, y) == pytest.approx(12.0, rel=0.03)
 
 
+def test_fid_terms_split_the_mean_shift_from_the_covariance_mismatch():
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(4000, 3))
+    shifted, widened = x + np.array([1.0, 0.0, -1.0]), 2.0 * rng.normal(size=(4000, 3))
+    mean_term, cov_term = M.fid_terms(x, shifted)          # a pure shift: |d|² = 2, covariances alike
+    assert mean_term == pytest.approx(2.0, rel=1e-9) and cov_term == pytest.approx(0.0, abs=1e-8)
+    mean_term, cov_term = M.fid_terms(x, widened)           # a pure scale: N(0, I) vs N(0, 4I) -> 3 (2 - 1)²
+    assert mean_term < 0.01 and cov_term == pytest.approx(3.0, rel=0.05)
+    for y in (shifted, widened):
+        assert sum(M.fid_terms(x, y)) == pytest.approx(M.fid(x, y), rel=1e-12)
+
+
 def test_fid_singular_covariance_uses_guard():
     # rank-deficient covariances (fewer samples than dims) still give a finite real number
     rng = np.random.default_rng(6)

@@ -1,0 +1,130 @@
+"""Where a checkpoint's generated FID comes from: FID split into its mean-shift and covariance terms, for
+real motion, VQ-VAE reconstructions, generated motion at the length the model chooses, and generated motion
+with its length fixed to the ground-truth crop's, all on the same draws of the test items in one run.
+
+    python benchmarks/fid_breakdown.py --checkpoint default --dataset /tmp/emb/corpus --replications 2
+
+A diagnostic beside ``parco eval`` (same evaluator, test items, crops and metric code; one shared random stream
+per replication, so its ground-truth draws after the first batch are not those of ``parco eval``'s passes).
+Generated rows sample with the checkpoint's recommended guidance and stop rule (what ``parco run`` uses) unless
+``--guidance`` / ``--stop`` say otherwise. If fixing the length removes most of the gap to the VQ-VAE's FID,
+the model's length choice is what costs FID; if the gap stays, it is the motion itself.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from parco.eval import metrics as M
+from parco.eval import protocol as P
+from parco.eval import sources as S
+from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
+from parco.eval.testset import MAX_MOTION_LEN, load_test_items
+from parco.eval.threads import torch_threads
+from parco.model_zoo import guidance_scale, stop_rule
+
+ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)")
+
+
+def fixed_length_generations(gen: S.CheckpointGenerator, texts, frames, rng) -> list[np.ndarray]:
+    """One sample per text with exactly ``frames // 4`` tokens (grouped by length, batches of ``gen.batch``)."""
+    out: list[np.ndarray | None] = [None] * len(texts)
+    groups: dict[int, list[int]] = defaultdict(list)
+    for i, n in enumerate(frames):
+        groups[max(1, int(n) // 4)].append(i)
+    for tokens in sorted(groups):
+        idx = groups[tokens]
+        for i, motion in zip(idx, gen.generate([texts[i] for i in idx], rng, tokens=tokens)):
+            out[i] = motion
+    return out  # type: ignore[return-value]
+
+
+def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
+                batch: int = 32) -> dict:
+    rng = np.random.default_rng(seed + rep)
+    order = rng.permutation(len(items))
+    n = (len(items) // batch) * batch
+    picked = [items[i] for i in order[:n]]
+    draws = [it.draw(rng) for it in picked]
+    captions, crops = [d[0] for d in draws], [d[1] for d in draws]
+    texts = [c.text for c in captions]
+    motions = {ROWS[0]: S.RealSource()(captions, crops, picked, rng),
+               ROWS[1]: vq(captions, crops, picked, rng),
+               ROWS[2]: gen.generate(texts, rng),
+               ROWS[3]: fixed_length_generations(gen, texts, [len(c) for c in crops], rng)}
+    text_emb = np.concatenate([evaluator.embed_texts(captions[s:s + batch]) for s in range(0, n, batch)])
+    emb = lambda ms: np.concatenate([P.embed_raw(evaluator, ms[s:s + batch]) for s in range(0, n, batch)])  # noqa: E731
+    gt = emb(crops)
+    gt_frames = np.array([len(c) for c in crops], float)
+    out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std()}}
+    for name, ms in motions.items():
+        e = emb(ms)
+        mean_term, cov_term = M.fid_terms(gt, e)
+        frames = np.array([min(len(m), MAX_MOTION_LEN) for m in ms], float)
+        out[name] = {"fid": M.fid(gt, e), "mean_term": mean_term, "cov_term": cov_term,
+                     "top1": float(M.r_precision(text_emb, e)[0]), "mm_dist": M.matching_score(text_emb, e),
+                     "frames_mean": frames.mean(), "frames_std": frames.std(),
+                     "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None}
+    return out
+
+
+def run(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, replications: int = 2,
+        seed: int = 0) -> list[dict]:
+    reps = []
+    for r in range(replications):
+        t0 = time.time()
+        reps.append(replication(evaluator, items, vq, gen, r, seed))
+        print(f"replication {r + 1}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+    return reps
+
+
+def table(reps: list[dict]) -> str:
+    """The rows, each the mean of its replications."""
+    lines = [f"ground-truth crops: {np.mean([x['ground truth']['frames_mean'] for x in reps]):.1f} ± "
+             f"{np.mean([x['ground truth']['frames_std'] for x in reps]):.1f} frames (mean ± std)",
+             f"{'row (mean of replications)':34s} {'FID':>8s} {'|dmu|^2':>8s} {'cov':>8s} {'top-1':>6s} "
+             f"{'MM-Dist':>7s} {'frames':>13s} {'corr':>5s}"]
+    for name in ROWS:
+        v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan]) for k in reps[0][name]}
+        lines.append(f"{name:34s} {v['fid']:8.4f} {v['mean_term']:8.4f} {v['cov_term']:8.4f} {v['top1']:6.3f} "
+                     f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} {v['frames_corr_gt']:5.2f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default="default")
+    ap.add_argument("--dataset", required=True, help="corpus directory (HumanML3D layout) with a test split")
+    ap.add_argument("--evaluator", default=None, help="corpus evaluator .safetensors (default: the shipped one)")
+    ap.add_argument("--replications", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--guidance", type=float, default=None)
+    ap.add_argument("--stop", choices=("any", "mean"), default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("-o", "--output", default=None, help="write the per-replication numbers as JSON")
+    a = ap.parse_args(argv)
+    with torch_threads(a.threads):
+        bundle = S.load_bundle(a.checkpoint)
+        extra = bundle.extra or {}
+        guidance, stop = guidance_scale(extra, a.guidance, a.checkpoint), stop_rule(extra, a.stop)
+        evaluator = CorpusEvaluator.load(a.evaluator) if a.evaluator else shipped_evaluator()
+        items = load_test_items(a.dataset, "test")
+        vq, gen = S.VQReconSource(bundle), S.CheckpointGenerator(bundle, stop=stop, guidance=guidance)
+        print(f"{a.checkpoint}: guidance {guidance:g}, stop {stop}; {len(items)} test items; "
+              f"evaluator {evaluator.name}; {a.replications} replications", flush=True)
+        reps = run(evaluator, items, vq, gen, a.replications, a.seed)
+    print(table(reps))
+    if a.output:
+        with open(a.output, "w") as f:
+            json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "replications": reps},
+                      f, indent=1, default=float)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
