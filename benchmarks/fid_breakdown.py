@@ -26,9 +26,34 @@ from parco.eval import sources as S
 from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
 from parco.eval.testset import MAX_MOTION_LEN, load_test_items
 from parco.eval.threads import torch_threads
+from parco.feature_layout import layout
 from parco.model_zoo import guidance_scale, stop_rule
 
 ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)")
+
+
+GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
+
+
+def _pooled(motions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-channel mean and std over every frame, and std of the frame-to-frame change."""
+    frames = np.concatenate([np.asarray(m, np.float64) for m in motions])
+    steps = np.concatenate([np.diff(np.asarray(m, np.float64), axis=0) for m in motions if len(m) > 1])
+    return frames.mean(0), frames.std(0), steps.std(0)
+
+
+def feature_gaps(real, other, dataset: str = "humanml3d") -> dict:
+    """Per feature group of the raw features: mean shift in units of the real std (channel average), std
+    ratio and frame-to-frame-change std ratio (roughness) against ``real``."""
+    (m0, s0, d0), (m1, s1, d1) = _pooled(real), _pooled(other)
+    lay, out = layout(dataset), {}
+    for g in GROUPS:
+        sl = getattr(lay, g)
+        ok = s0[sl] > 1e-6
+        out[g] = {"shift": float(np.mean(np.abs(m1[sl] - m0[sl])[ok] / s0[sl][ok])),
+                  "std_ratio": float(np.mean(s1[sl][ok] / s0[sl][ok])),
+                  "rough_ratio": float(np.mean(d1[sl][ok] / np.maximum(d0[sl][ok], 1e-9)))}
+    return out
 
 
 def fixed_length_generations(gen: S.CheckpointGenerator, texts, frames, rng) -> list[np.ndarray]:
@@ -45,7 +70,7 @@ def fixed_length_generations(gen: S.CheckpointGenerator, texts, frames, rng) -> 
 
 
 def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
-                batch: int = 32) -> dict:
+                batch: int = 32, rows=ROWS) -> dict:
     rng = np.random.default_rng(seed + rep)
     order = rng.permutation(len(items))
     n = (len(items) // batch) * batch
@@ -53,10 +78,11 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     draws = [it.draw(rng) for it in picked]
     captions, crops = [d[0] for d in draws], [d[1] for d in draws]
     texts = [c.text for c in captions]
-    motions = {ROWS[0]: S.RealSource()(captions, crops, picked, rng),
-               ROWS[1]: vq(captions, crops, picked, rng),
-               ROWS[2]: gen.generate(texts, rng),
-               ROWS[3]: fixed_length_generations(gen, texts, [len(c) for c in crops], rng)}
+    make = {ROWS[0]: lambda: S.RealSource()(captions, crops, picked, rng),
+            ROWS[1]: lambda: vq(captions, crops, picked, rng),
+            ROWS[2]: lambda: gen.generate(texts, rng),
+            ROWS[3]: lambda: fixed_length_generations(gen, texts, [len(c) for c in crops], rng)}
+    motions = {name: make[name]() for name in ROWS if name in rows}
     text_emb = np.concatenate([evaluator.embed_texts(captions[s:s + batch]) for s in range(0, n, batch)])
     emb = lambda ms: np.concatenate([P.embed_raw(evaluator, ms[s:s + batch]) for s in range(0, n, batch)])  # noqa: E731
     gt = emb(crops)
@@ -69,16 +95,17 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
         out[name] = {"fid": M.fid(gt, e), "mean_term": mean_term, "cov_term": cov_term,
                      "top1": float(M.r_precision(text_emb, e)[0]), "mm_dist": M.matching_score(text_emb, e),
                      "frames_mean": frames.mean(), "frames_std": frames.std(),
-                     "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None}
+                     "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None,
+                     "features": feature_gaps(crops, ms, gen.dataset)}
     return out
 
 
 def run(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, replications: int = 2,
-        seed: int = 0) -> list[dict]:
+        seed: int = 0, rows=ROWS) -> list[dict]:
     reps = []
     for r in range(replications):
         t0 = time.time()
-        reps.append(replication(evaluator, items, vq, gen, r, seed))
+        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows))
         print(f"replication {r + 1}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     return reps
 
@@ -89,10 +116,20 @@ def table(reps: list[dict]) -> str:
              f"{np.mean([x['ground truth']['frames_std'] for x in reps]):.1f} frames (mean ± std)",
              f"{'row (mean of replications)':34s} {'FID':>8s} {'|dmu|^2':>8s} {'cov':>8s} {'top-1':>6s} "
              f"{'MM-Dist':>7s} {'frames':>13s} {'corr':>5s}"]
-    for name in ROWS:
-        v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan]) for k in reps[0][name]}
+    for name in (r for r in ROWS if r in reps[0]):
+        v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan])
+             for k in reps[0][name] if k != "features"}
         lines.append(f"{name:34s} {v['fid']:8.4f} {v['mean_term']:8.4f} {v['cov_term']:8.4f} {v['top1']:6.3f} "
                      f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} {v['frames_corr_gt']:5.2f}")
+    lines += ["", "raw features against the ground-truth crops, per group: mean shift (in real stds) / std ratio / "
+              "frame-to-frame-change std ratio"]
+    lines.append(f"{'row':34s} " + " ".join(f"{g:>17s}" for g in GROUPS))
+    for name in (r for r in ROWS if r in reps[0]):
+        cells = []
+        for g in GROUPS:
+            v = [np.mean([x[name]["features"][g][k] for x in reps]) for k in ("shift", "std_ratio", "rough_ratio")]
+            cells.append(f"{v[0]:5.2f}/{v[1]:5.2f}/{v[2]:5.2f}")
+        lines.append(f"{name:34s} " + " ".join(f"{c:>17s}" for c in cells))
     return "\n".join(lines)
 
 
@@ -105,9 +142,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--guidance", type=float, default=None)
     ap.add_argument("--stop", choices=("any", "mean"), default=None)
+    ap.add_argument("--rows", default="real,vq,gen,gen-gt",
+                    help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("-o", "--output", default=None, help="write the per-replication numbers as JSON")
     a = ap.parse_args(argv)
+    keys = dict(zip(("real", "vq", "gen", "gen-gt"), ROWS))
+    if not a.rows or any(r not in keys for r in a.rows.split(",")):
+        ap.error(f"--rows is {a.rows!r}; expected a comma list of {', '.join(keys)}")
+    rows = tuple(keys[r] for r in a.rows.split(","))
     with torch_threads(a.threads):
         bundle = S.load_bundle(a.checkpoint)
         extra = bundle.extra or {}
@@ -117,11 +160,12 @@ def main(argv=None) -> int:
         vq, gen = S.VQReconSource(bundle), S.CheckpointGenerator(bundle, stop=stop, guidance=guidance)
         print(f"{a.checkpoint}: guidance {guidance:g}, stop {stop}; {len(items)} test items; "
               f"evaluator {evaluator.name}; {a.replications} replications", flush=True)
-        reps = run(evaluator, items, vq, gen, a.replications, a.seed)
+        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows)
     print(table(reps))
     if a.output:
         with open(a.output, "w") as f:
-            json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "replications": reps},
+            json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "rows": rows,
+                       "replications": reps},
                       f, indent=1, default=float)
     return 0
 

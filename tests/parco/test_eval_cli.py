@@ -117,6 +117,15 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     fixed = rep["generated (ground-truth length)"]
     assert fixed["frames_mean"] == pytest.approx(rep["ground truth"]["frames_mean"])
     assert fixed["frames_corr_gt"] == pytest.approx(1.0)
+    assert set(fixed["features"]) == set(bench.GROUPS)
+    rng = np.random.default_rng(0)
+    real = [rng.normal(size=(40, 263)) for _ in range(20)]
+    same = bench.feature_gaps(real, real)
+    assert all(v == {"shift": 0.0, "std_ratio": 1.0, "rough_ratio": 1.0} for v in same.values())
+    smooth = [np.cumsum(m, axis=0) / 10 + 1.0 for m in real]   # other statistics, much smoother steps
+    gaps = bench.feature_gaps(real, [np.concatenate([m[:, :4], s[:, 4:]], axis=1) for m, s in zip(real, smooth)])
+    assert gaps["root_rot_vel"] == same["root_rot_vel"] and gaps["ric"]["shift"] > 0.5
+    assert gaps["vel"]["rough_ratio"] == pytest.approx(0.1 / np.sqrt(2), rel=0.05)   # real steps: std √2
     assert all(name in bench.table(reps) for name in bench.ROWS)
 
 
