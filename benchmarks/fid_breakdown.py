@@ -4,10 +4,11 @@ with its length fixed to the ground-truth crop's, all on the same draws of the t
 
     python benchmarks/fid_breakdown.py --checkpoint default --dataset /tmp/emb/corpus --replications 2
 
-A diagnostic beside ``parco eval`` (same evaluator, test items, crops and metric code; one shared random stream
-per replication, so its ground-truth draws after the first batch are not those of ``parco eval``'s passes).
+A diagnostic beside ``parco eval`` (same evaluator, test items, crop rule and metric code). Each replication
+draws every (caption, crop) first from its seed, so the ground truth is the same whichever ``--rows`` or sampling
+flags are given (after the first pool it is not ``parco eval``'s, which interleaves draws and sampling).
 Generated rows sample with the checkpoint's recommended guidance and stop rule (what ``parco run`` uses) unless
-``--guidance`` / ``--stop`` say otherwise. If fixing the length removes most of the gap to the VQ-VAE's FID,
+``--guidance`` / ``--stop`` / ``--temperature`` say otherwise. If fixing the length removes most of the gap to the VQ-VAE's FID,
 the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 """
 from __future__ import annotations
@@ -30,8 +31,6 @@ from parco.feature_layout import layout
 from parco.model_zoo import guidance_scale, stop_rule
 
 ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)")
-
-
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
 
 
@@ -120,7 +119,8 @@ def table(reps: list[dict]) -> str:
         v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan])
              for k in reps[0][name] if k != "features"}
         lines.append(f"{name:34s} {v['fid']:8.4f} {v['mean_term']:8.4f} {v['cov_term']:8.4f} {v['top1']:6.3f} "
-                     f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} {v['frames_corr_gt']:5.2f}")
+                     f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} "
+                     f"{v['frames_corr_gt']:5.2f}")
     lines += ["", "raw features against the ground-truth crops, per group: mean shift (in real stds) / std ratio / "
               "frame-to-frame-change std ratio"]
     lines.append(f"{'row':34s} " + " ".join(f"{g:>17s}" for g in GROUPS))
@@ -142,6 +142,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--guidance", type=float, default=None)
     ap.add_argument("--stop", choices=("any", "mean"), default=None)
+    ap.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
     ap.add_argument("--rows", default="real,vq,gen,gen-gt",
                     help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length)")
     ap.add_argument("--threads", type=int, default=1)
@@ -157,14 +158,18 @@ def main(argv=None) -> int:
         guidance, stop = guidance_scale(extra, a.guidance, a.checkpoint), stop_rule(extra, a.stop)
         evaluator = CorpusEvaluator.load(a.evaluator) if a.evaluator else shipped_evaluator()
         items = load_test_items(a.dataset, "test")
-        vq, gen = S.VQReconSource(bundle), S.CheckpointGenerator(bundle, stop=stop, guidance=guidance)
-        print(f"{a.checkpoint}: guidance {guidance:g}, stop {stop}; {len(items)} test items; "
-              f"evaluator {evaluator.name}; {a.replications} replications", flush=True)
+        if not a.temperature > 0:
+            ap.error(f"--temperature is {a.temperature}; expected a number > 0")
+        vq = S.VQReconSource(bundle)
+        gen = S.CheckpointGenerator(bundle, stop=stop, guidance=guidance, temperature=a.temperature)
+        print(f"{a.checkpoint}: guidance {guidance:g}, stop {stop}, temperature {a.temperature:g}; "
+              f"{len(items)} test items; evaluator {evaluator.name}; {a.replications} replications", flush=True)
         reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows)
     print(table(reps))
     if a.output:
         with open(a.output, "w") as f:
-            json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "rows": rows,
+            json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "temperature": a.temperature,
+                       "rows": rows,
                        "replications": reps},
                       f, indent=1, default=float)
     return 0
