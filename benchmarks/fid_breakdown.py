@@ -8,8 +8,8 @@ A diagnostic beside ``parco eval`` (same evaluator, test items, crop rule and me
 draws every (caption, crop) first from its seed, so the ground truth is the same whichever ``--rows`` or sampling
 flags are given (after the first pool it is not ``parco eval``'s, which interleaves draws and sampling).
 Generated rows sample with the checkpoint's recommended guidance and stop rule (what ``parco run`` uses) unless
-``--guidance`` / ``--stop`` / ``--temperature`` say otherwise. If fixing the length removes most of the gap to the VQ-VAE's FID,
-the model's length choice is what costs FID; if the gap stays, it is the motion itself.
+``--guidance`` / ``--stop`` / ``--temperature`` say otherwise. If fixing the length removes most of the gap to
+the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 """
 from __future__ import annotations
 
@@ -152,14 +152,14 @@ def main(argv=None) -> int:
     if not a.rows or any(r not in keys for r in a.rows.split(",")):
         ap.error(f"--rows is {a.rows!r}; expected a comma list of {', '.join(keys)}")
     rows = tuple(keys[r] for r in a.rows.split(","))
+    if not a.temperature > 0:
+        ap.error(f"--temperature is {a.temperature}; expected a number > 0")
     with torch_threads(a.threads):
         bundle = S.load_bundle(a.checkpoint)
         extra = bundle.extra or {}
         guidance, stop = guidance_scale(extra, a.guidance, a.checkpoint), stop_rule(extra, a.stop)
         evaluator = CorpusEvaluator.load(a.evaluator) if a.evaluator else shipped_evaluator()
         items = load_test_items(a.dataset, "test")
-        if not a.temperature > 0:
-            ap.error(f"--temperature is {a.temperature}; expected a number > 0")
         vq = S.VQReconSource(bundle)
         gen = S.CheckpointGenerator(bundle, stop=stop, guidance=guidance, temperature=a.temperature)
         print(f"{a.checkpoint}: guidance {guidance:g}, stop {stop}, temperature {a.temperature:g}; "
@@ -169,9 +169,7 @@ def main(argv=None) -> int:
     if a.output:
         with open(a.output, "w") as f:
             json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "temperature": a.temperature,
-                       "rows": rows,
-                       "replications": reps},
-                      f, indent=1, default=float)
+                       "rows": rows, "replications": reps}, f, indent=1, default=float)
     return 0
 
 
