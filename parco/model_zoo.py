@@ -73,8 +73,8 @@ def clean_prompt(text) -> tuple[str, str | None]:
     return text, warning
 
 
-def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int) -> int | None:
-    """Requested duration [s] -> tokens per part (None = let the model decide)."""
+def check_length(length_s: float | None) -> float | None:
+    """A requested duration [s] as a float (None = let the model decide); ``PromptError`` outside 1-10 s."""
     if length_s is None:
         return None
     try:
@@ -83,6 +83,14 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
         raise PromptError(f"length must be a number of seconds, got {length_s!r}") from None
     if not (np.isfinite(length_s) and MIN_LENGTH_S <= length_s <= MAX_LENGTH_S):
         raise PromptError(f"length {length_s} s is outside {MIN_LENGTH_S:g}-{MAX_LENGTH_S:g} s")
+    return length_s
+
+
+def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int) -> int | None:
+    """Requested duration [s] -> tokens per part (None = let the model decide)."""
+    length_s = check_length(length_s)
+    if length_s is None:
+        return None
     return int(min(max(round(length_s * fps / rate), 1), max_tokens))
 
 

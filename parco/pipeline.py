@@ -317,9 +317,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         raise BridgeError(f"--candidates is {candidates!r}; expected a whole number >= 1 (1 = a single sample)")
     if candidates > 1 and not clean_feet:
         raise BridgeError("--candidates ranks cleaned motions; drop --no-foot-cleanup or use --candidates 1")
-    from parco.model_zoo import check_guidance
+    from parco.model_zoo import check_guidance, check_length, clean_prompt
 
     check_guidance(guidance)
+    clean_prompt(text)            # bad input fails here, before the run directory exists
+    check_length(length_s)
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
     out.mkdir(parents=True, exist_ok=True)
     result = RunResult(out_dir=out)

@@ -40,12 +40,13 @@ def test_parco_run_cli_writes_every_contract(tmp_path):
 
 
 def test_run_stops_at_first_failing_stage(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "parco.cli", "run", "   ", "--out", str(tmp_path / "r")],
+    proc = subprocess.run([sys.executable, "-m", "parco.cli", "run", "a person walks", "--out", str(tmp_path / "r"),
+                           "--checkpoint", str(tmp_path / "no_such_checkpoint"), "--stream", "none"],
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
+    assert proc.returncode == 3
     err = proc.stderr.strip().splitlines()
-    assert len(err) == 1 and "generate" in err[0], proc.stderr
-    assert not (tmp_path / "r" / "traj.npz").exists()
+    assert len(err) == 1 and "stage 'generate' failed" in err[0], proc.stderr
+    assert not (tmp_path / "r" / "motion.npz").exists() and not (tmp_path / "r" / "traj.npz").exists()
 
 
 def test_run_flags_turn_the_foot_cleanup_off():
@@ -59,11 +60,25 @@ def test_run_flags_turn_the_foot_cleanup_off():
 
 @pytest.mark.parametrize("argv,needle", [(["--candidates", "0"], "whole number >= 1"),
                                          (["--candidates", "3", "--no-foot-cleanup"], "--no-foot-cleanup")])
-def test_bad_candidate_options_are_one_line_errors(tmp_path, argv, needle):
+def test_bad_candidate_options_are_one_line_errors(tmp_path, capsys, argv, needle):
     from parco.cli import main
 
     assert main(["run", "a person walks", "--out", str(tmp_path / "r"), "--stream", "none"] + argv) == 2
-    assert not (tmp_path / "r").exists()
+    assert not (tmp_path / "r").exists() and needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text,argv,needle", [("   ", [], "prompt is empty"),
+                                              ("a person walks", ["--length", "0.5"], "outside 1-10 s"),
+                                              ("a person walks", ["--length", "nan"], "outside 1-10 s"),
+                                              ("a person walks \udcff", [], "not valid UTF-8")])
+def test_bad_prompt_or_length_fails_before_the_run_directory_exists(tmp_path, monkeypatch, capsys, text, argv,
+                                                                    needle):
+    from parco.cli import main
+
+    monkeypatch.chdir(tmp_path)    # the default run directory is runs/<time>_<slug> under the working directory
+    assert main(["run", text, "--stream", "none"] + argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and not (tmp_path / "runs").exists()
 
 
 def test_candidates_come_from_one_seeded_batch_and_the_most_balanced_is_kept(torch_one_thread):
