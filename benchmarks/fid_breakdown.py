@@ -86,7 +86,10 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     emb = lambda ms: np.concatenate([P.embed_raw(evaluator, ms[s:s + batch]) for s in range(0, n, batch)])  # noqa: E731
     gt = emb(crops)
     gt_frames = np.array([len(c) for c in crops], float)
-    out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std()}}
+    edges = np.quantile(gt_frames, [1 / 3, 2 / 3])
+    third = np.digitize(gt_frames, edges, right=True)     # 0 / 1 / 2: the crop's length tercile
+    out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std(),
+                            "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist()}}
     for name, ms in motions.items():
         e = emb(ms)
         mean_term, cov_term = M.fid_terms(gt, e)
@@ -95,7 +98,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      "top1": float(M.r_precision(text_emb, e)[0]), "mm_dist": M.matching_score(text_emb, e),
                      "frames_mean": frames.mean(), "frames_std": frames.std(),
                      "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None,
-                     "features": feature_gaps(crops, ms, gen.dataset)}
+                     "features": feature_gaps(crops, ms, gen.dataset),
+                     "fid_by_length": [M.fid(gt[third == k], e[third == k]) for k in range(3)]}
     return out
 
 
@@ -117,10 +121,16 @@ def table(reps: list[dict]) -> str:
              f"{'MM-Dist':>7s} {'frames':>13s} {'corr':>5s}"]
     for name in (r for r in ROWS if r in reps[0]):
         v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan])
-             for k in reps[0][name] if k != "features"}
+             for k in reps[0][name] if k not in ("features", "fid_by_length")}
         lines.append(f"{name:34s} {v['fid']:8.4f} {v['mean_term']:8.4f} {v['cov_term']:8.4f} {v['top1']:6.3f} "
                      f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} "
                      f"{v['frames_corr_gt']:5.2f}")
+    edges = np.mean([x["ground truth"]["tercile_edges"] for x in reps], axis=0)
+    lines += ["", f"FID within the ground-truth crop's length tercile (<= {edges[0]:.0f} / <= {edges[1]:.0f} / longer "
+              f"frames; about {np.mean([x['ground truth']['tercile_sizes'] for x in reps]):.0f} items each)"]
+    for name in (r for r in ROWS if r in reps[0]):
+        v = np.mean([x[name]["fid_by_length"] for x in reps], axis=0)
+        lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))
     lines += ["", "raw features against the ground-truth crops, per group: mean shift (in real stds) / std ratio / "
               "frame-to-frame-change std ratio"]
     lines.append(f"{'row':34s} " + " ".join(f"{g:>17s}" for g in GROUPS))

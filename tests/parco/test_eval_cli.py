@@ -117,7 +117,8 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     fixed = rep["generated (ground-truth length)"]
     assert fixed["frames_mean"] == pytest.approx(rep["ground truth"]["frames_mean"])
     assert fixed["frames_corr_gt"] == pytest.approx(1.0)
-    assert set(fixed["features"]) == set(bench.GROUPS)
+    assert set(fixed["features"]) == set(bench.GROUPS) and len(fixed["fid_by_length"]) == 3
+    assert sum(rep["ground truth"]["tercile_sizes"]) == (len(load_test_items(root, "test")) // 32) * 32
     rng = np.random.default_rng(0)
     real = [rng.normal(size=(40, 263)) for _ in range(20)]
     same = bench.feature_gaps(real, real)
