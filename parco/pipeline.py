@@ -323,9 +323,18 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     clean_prompt(text)            # bad input fails here, before the run directory exists
     check_length(length_s)
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
+    made = [d for d in (out, *out.parents) if not d.exists()]     # the directories this call makes, deepest first
     out.mkdir(parents=True, exist_ok=True)
     result = RunResult(out_dir=out)
     say = echo or (lambda _s: None)
+
+    def failed(name: str, message: str) -> StageFailed:
+        """The stage's failure; the directories this call made are removed when nothing was written."""
+        if made and not any(out.iterdir()):
+            for d in made:
+                d.rmdir()
+            return StageFailed(name, message)
+        return StageFailed(name, message, out)
 
     def stage(name: str, fn):
         t0 = time.perf_counter()
@@ -334,12 +343,12 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         except BridgeError as exc:
             result.stages.append(StageResult(name, time.perf_counter() - t0, str(exc), ok=False))
             say(f"  {name:<9} FAILED after {time.perf_counter() - t0:5.2f} s")
-            raise StageFailed(name, str(exc), out) from exc
+            raise failed(name, str(exc)) from exc
         dt = time.perf_counter() - t0
         result.stages.append(StageResult(name, dt, summary, ok))
         say(f"  {name:<9} {dt:6.2f} s  {summary}")
         if not ok:
-            raise StageFailed(name, summary, out)
+            raise failed(name, summary)
         return value
 
     robot_spec = _robot(robot)

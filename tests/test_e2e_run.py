@@ -40,13 +40,19 @@ def test_parco_run_cli_writes_every_contract(tmp_path):
 
 
 def test_run_stops_at_first_failing_stage(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "parco.cli", "run", "a person walks", "--out", str(tmp_path / "r"),
-                           "--checkpoint", str(tmp_path / "no_such_checkpoint"), "--stream", "none"],
-                          capture_output=True, text=True, timeout=120)
+    def run(out):
+        return subprocess.run([sys.executable, "-m", "parco.cli", "run", "a person walks", "--out", str(out),
+                               "--checkpoint", str(tmp_path / "no_such_checkpoint"), "--stream", "none"],
+                              capture_output=True, text=True, timeout=120)
+
+    proc = run(tmp_path / "r" / "s")
     assert proc.returncode == 3
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and "stage 'generate' failed" in err[0], proc.stderr
-    assert not (tmp_path / "r" / "motion.npz").exists() and not (tmp_path / "r" / "traj.npz").exists()
+    # nothing was written, so the directories it made (r/ and r/s/) are gone and the message points to none
+    assert not (tmp_path / "r").exists() and "outputs so far" not in err[0]
+    (tmp_path / "mine").mkdir()   # a directory the user made stays
+    assert run(tmp_path / "mine").returncode == 3 and (tmp_path / "mine").is_dir()
 
 
 def test_run_flags_turn_the_foot_cleanup_off():
