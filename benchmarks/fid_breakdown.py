@@ -34,17 +34,17 @@ ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)",
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
 
 
-def _pooled(motions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pooled(motions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-channel mean and std over every frame, and std of the frame-to-frame change."""
     frames = np.concatenate([np.asarray(m, np.float64) for m in motions])
     steps = np.concatenate([np.diff(np.asarray(m, np.float64), axis=0) for m in motions if len(m) > 1])
     return frames.mean(0), frames.std(0), steps.std(0)
 
 
-def feature_gaps(real, other, dataset: str = "humanml3d") -> dict:
+def feature_gaps(real_stats, other, dataset: str = "humanml3d") -> dict:
     """Per feature group of the raw features: mean shift in units of the real std (channel average), std
-    ratio and frame-to-frame-change std ratio (roughness) against ``real``."""
-    (m0, s0, d0), (m1, s1, d1) = _pooled(real), _pooled(other)
+    ratio and frame-to-frame-change std ratio (roughness) against ``real_stats`` (``pooled`` of the real)."""
+    (m0, s0, d0), (m1, s1, d1) = real_stats, pooled(other)
     lay, out = layout(dataset), {}
     for g in GROUPS:
         sl = getattr(lay, g)
@@ -84,7 +84,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     motions = {name: make[name]() for name in ROWS if name in rows}
     text_emb = np.concatenate([evaluator.embed_texts(captions[s:s + batch]) for s in range(0, n, batch)])
     emb = lambda ms: np.concatenate([P.embed_raw(evaluator, ms[s:s + batch]) for s in range(0, n, batch)])  # noqa: E731
-    gt = emb(crops)
+    gt, gt_stats = emb(crops), pooled(crops)
     gt_frames = np.array([len(c) for c in crops], float)
     edges = np.quantile(gt_frames, [1 / 3, 2 / 3])
     third = np.digitize(gt_frames, edges, right=True)     # 0 / 1 / 2: the crop's length tercile
@@ -94,11 +94,11 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
         e = emb(ms)
         mean_term, cov_term = M.fid_terms(gt, e)
         frames = np.array([min(len(m), MAX_MOTION_LEN) for m in ms], float)
-        out[name] = {"fid": M.fid(gt, e), "mean_term": mean_term, "cov_term": cov_term,
+        out[name] = {"fid": mean_term + cov_term, "mean_term": mean_term, "cov_term": cov_term,
                      "top1": float(M.r_precision(text_emb, e)[0]), "mm_dist": M.matching_score(text_emb, e),
                      "frames_mean": frames.mean(), "frames_std": frames.std(),
                      "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None,
-                     "features": feature_gaps(crops, ms, gen.dataset),
+                     "features": feature_gaps(gt_stats, ms, gen.dataset),
                      "fid_by_length": [M.fid(gt[third == k], e[third == k]) for k in range(3)]}
     return out
 

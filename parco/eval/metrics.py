@@ -100,27 +100,24 @@ def gaussian_statistics(emb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e.mean(axis=0), np.cov(e, rowvar=False)
 
 
-def _checked_statistics(mu1, sigma1, mu2, sigma2):
+def _frechet_terms(mu1, sigma1, mu2, sigma2, eps: float) -> tuple[float, float]:
+    """``(|mu1 - mu2|², tr(S1) + tr(S2) - 2 tr(sqrtm(S1 S2)))`` with the official guards (``frechet_distance``)."""
     mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
     s1, s2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)
     if mu1.shape != mu2.shape or s1.shape != s2.shape or s1.shape != (len(mu1), len(mu1)):
         raise MetricError(f"FID statistics disagree in shape: mu {mu1.shape}/{mu2.shape}, "
                           f"sigma {s1.shape}/{s2.shape}")
-    return mu1, s1, mu2, s2
-
-
-def _trace_sqrt_product(s1: np.ndarray, s2: np.ndarray, eps: float) -> float:
-    """``tr(sqrtm(S1 S2))`` with the official guards (see ``frechet_distance``)."""
+    diff = mu1 - mu2
     covmean = linalg.sqrtm(s1 @ s2)
     if not np.isfinite(covmean).all():
-        offset = np.eye(len(s1)) * eps
+        offset = np.eye(len(mu1)) * eps
         covmean = linalg.sqrtm((s1 + offset) @ (s2 + offset))
     if np.iscomplexobj(covmean):
         if not np.allclose(np.diagonal(covmean).imag, 0.0, atol=FID_IMAG_ATOL):
             raise MetricError(f"FID: sqrtm has an imaginary component of {np.abs(covmean.imag).max():.3g} "
                               f"(> {FID_IMAG_ATOL}); the covariances are too ill-conditioned; use more samples")
         covmean = covmean.real
-    return float(np.trace(covmean))
+    return float(diff @ diff), float(np.trace(s1) + np.trace(s2) - 2.0 * np.trace(covmean))
 
 
 def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray,
@@ -132,9 +129,8 @@ def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma
     imaginary parts of its diagonal above 1e-3 raise ``MetricError`` (smaller ones
     are dropped), as in the official implementation.
     """
-    mu1, s1, mu2, s2 = _checked_statistics(mu1, sigma1, mu2, sigma2)
-    diff = mu1 - mu2
-    return float(diff @ diff + np.trace(s1) + np.trace(s2) - 2.0 * _trace_sqrt_product(s1, s2, eps))
+    mean_term, cov_term = _frechet_terms(mu1, sigma1, mu2, sigma2, eps)
+    return mean_term + cov_term
 
 
 def fid(real_emb: np.ndarray, gen_emb: np.ndarray) -> float:
@@ -143,11 +139,9 @@ def fid(real_emb: np.ndarray, gen_emb: np.ndarray) -> float:
 
 
 def fid_terms(real_emb: np.ndarray, gen_emb: np.ndarray) -> tuple[float, float]:
-    """FID's two terms, a diagnostic (their sum is ``fid`` up to rounding): the mean shift ``|mu1 - mu2|²``
-    and the covariance term ``tr(S1) + tr(S2) - 2 tr(sqrtm(S1 S2))``."""
-    mu1, s1, mu2, s2 = _checked_statistics(*gaussian_statistics(real_emb), *gaussian_statistics(gen_emb))
-    diff = mu1 - mu2
-    return float(diff @ diff), float(np.trace(s1) + np.trace(s2) - 2.0 * _trace_sqrt_product(s1, s2, FID_EPS))
+    """FID's two terms, a diagnostic whose sum is ``fid``: the mean shift ``|mu1 - mu2|²`` and the
+    covariance term ``tr(S1) + tr(S2) - 2 tr(sqrtm(S1 S2))``."""
+    return _frechet_terms(*gaussian_statistics(real_emb), *gaussian_statistics(gen_emb), FID_EPS)
 
 
 def diversity(emb: np.ndarray, n_pairs: int = DIVERSITY_PAIRS, rng: np.random.Generator | None = None) -> float:

@@ -121,10 +121,11 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     assert sum(rep["ground truth"]["tercile_sizes"]) == (len(load_test_items(root, "test")) // 32) * 32
     rng = np.random.default_rng(0)
     real = [rng.normal(size=(40, 263)) for _ in range(20)]
-    same = bench.feature_gaps(real, real)
+    same = bench.feature_gaps(bench.pooled(real), real)
     assert all(v == {"shift": 0.0, "std_ratio": 1.0, "rough_ratio": 1.0} for v in same.values())
     smooth = [np.cumsum(m, axis=0) / 10 + 1.0 for m in real]   # other statistics, much smoother steps
-    gaps = bench.feature_gaps(real, [np.concatenate([m[:, :4], s[:, 4:]], axis=1) for m, s in zip(real, smooth)])
+    mixed = [np.concatenate([m[:, :4], s[:, 4:]], axis=1) for m, s in zip(real, smooth)]
+    gaps = bench.feature_gaps(bench.pooled(real), mixed)
     assert gaps["root_rot_vel"] == same["root_rot_vel"] and gaps["ric"]["shift"] > 0.5
     assert gaps["vel"]["rough_ratio"] == pytest.approx(0.1 / np.sqrt(2), rel=0.05)   # real steps: std √2
     assert all(name in bench.table(reps) for name in bench.ROWS)
