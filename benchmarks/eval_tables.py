@@ -19,7 +19,12 @@ def cell(m: dict | None) -> str:
     return "-" if not m else f"{m['mean']:.3f} ± {m['conf95']:.3f}"
 
 
-OFFICIAL_SAMPLING = {"greedy": False, "top_k": None, "temperature": 1.0, "stop": "any"}   # the paper protocol's
+def is_official(sampling: dict) -> bool:
+    """The paper protocol's sampling: categorical, every id, temperature 1, any-part End, no guidance (older result
+    files record no top-k as None and may lack guidance)."""
+    return (not sampling.get("greedy") and sampling.get("top_k") in (None, 0)
+            and sampling.get("temperature", 1.0) == 1.0 and sampling.get("stop") in (None, "any")
+            and sampling.get("guidance") in (None, 1.0))
 
 
 def metric_table(results: list[dict]) -> str:
@@ -27,7 +32,7 @@ def metric_table(results: list[dict]) -> str:
     gt_done = False
     for res in results:
         smp = res.get("sampling") or {}
-        note = "" if not smp or smp == OFFICIAL_SAMPLING else \
+        note = "" if not smp or is_official(smp) else \
             " (sampling: " + ", ".join(f"{k} {v}" for k, v in smp.items()) + ")"
         for name, row in res.get("rows", {}).items():
             if not gt_done:
@@ -48,7 +53,7 @@ def part_tables(results: list[dict]) -> str:
         if pc and pc.get("rerank", 1) > 1:
             out.append(f"Product pipeline ({pc['rerank']} candidates reranked by the corpus evaluator), "
                        "not the model's own numbers:")
-        if pc and {k: v for k, v in pc.items() if k != "rerank"} != OFFICIAL_SAMPLING:
+        if pc and not is_official(pc):
             out.append("Sampling: " + ", ".join(f"{k} {v}" for k, v in pc.items() if k != "rerank")
                        + " (the official protocol: categorical, temperature 1, any-part End)")
         pa = res.get("part_accuracy")

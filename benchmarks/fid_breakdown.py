@@ -7,17 +7,21 @@ with its length fixed to the ground-truth crop's, all on the same draws of the t
 A diagnostic beside ``parco eval`` (same evaluator, test items, crop rule and metric code). Each replication
 draws every (caption, crop) first from its seed, so the ground truth is the same whichever ``--rows`` or sampling
 flags are given (after the first pool it is not ``parco eval``'s, which interleaves draws and sampling).
-Generated rows sample with the checkpoint's recommended guidance and stop rule (what ``parco run`` uses) unless
-``--guidance`` / ``--stop`` / ``--temperature`` say otherwise. If fixing the length removes most of the gap to
+Generated rows sample with the checkpoint's recommended guidance, stop rule and top-k (what ``parco run`` uses)
+unless ``--guidance`` / ``--stop`` / ``--top-k`` / ``--temperature`` say otherwise. FID is also given per
+ground-truth length tercile and for the items of clips that show a held-out composition (``heldout.json``) apart
+from the rest. If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -28,7 +32,7 @@ from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
 from parco.eval.testset import MAX_MOTION_LEN, load_test_items
 from parco.eval.threads import torch_threads
 from parco.feature_layout import layout
-from parco.model_zoo import guidance_scale, stop_rule
+from parco.model_zoo import PromptError, Sampling
 
 ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)")
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
@@ -68,8 +72,16 @@ def fixed_length_generations(gen: S.CheckpointGenerator, texts, frames, rng) -> 
     return out  # type: ignore[return-value]
 
 
+def heldout_clips(root) -> set[str]:
+    """The test clips the corpus lists as showing a held-out composition (``heldout.json``; empty if absent)."""
+    path = Path(root) / "heldout.json"
+    if not path.is_file():
+        return set()
+    return set(json.loads(path.read_text(encoding="utf-8")).get("test_clips", []))
+
+
 def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
-                batch: int = 32, rows=ROWS) -> dict:
+                batch: int = 32, rows=ROWS, held: set[str] = frozenset()) -> dict:
     rng = np.random.default_rng(seed + rep)
     order = rng.permutation(len(items))
     n = (len(items) // batch) * batch
@@ -88,8 +100,12 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     gt_frames = np.array([len(c) for c in crops], float)
     edges = np.quantile(gt_frames, [1 / 3, 2 / 3])
     third = np.digitize(gt_frames, edges, right=True)     # 0 / 1 / 2: the crop's length tercile
+    # items of a clip that shows a held-out composition (its time-ranged segments included, which may show one
+    # phase of it only): compositions the model never saw in training
+    novel = np.array([it.name.split("#")[0] in held for it in picked])
     out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std(),
-                            "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist()}}
+                            "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist(),
+                            "heldout_items": int(novel.sum())}}
     for name, ms in motions.items():
         e = emb(ms)
         mean_term, cov_term = M.fid_terms(gt, e)
@@ -100,15 +116,17 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None,
                      "features": feature_gaps(gt_stats, ms, gen.dataset),
                      "fid_by_length": [M.fid(gt[third == k], e[third == k]) for k in range(3)]}
+        if 2 <= novel.sum() <= len(novel) - 2:
+            out[name]["fid_heldout"] = [M.fid(gt[novel], e[novel]), M.fid(gt[~novel], e[~novel])]
     return out
 
 
 def run(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, replications: int = 2,
-        seed: int = 0, rows=ROWS) -> list[dict]:
+        seed: int = 0, rows=ROWS, held: set[str] = frozenset()) -> list[dict]:
     reps = []
     for r in range(replications):
         t0 = time.time()
-        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows))
+        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held))
         print(f"replication {r + 1}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     return reps
 
@@ -131,6 +149,12 @@ def table(reps: list[dict]) -> str:
     for name in (r for r in ROWS if r in reps[0]):
         v = np.mean([x[name]["fid_by_length"] for x in reps], axis=0)
         lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))
+    if all("fid_heldout" in x[name] for x in reps for name in ROWS if name in x):
+        lines += ["", f"FID on items of clips showing a held-out composition (about "
+                  f"{np.mean([x['ground truth']['heldout_items'] for x in reps]):.0f}) / on the other items"]
+        for name in (r for r in ROWS if r in reps[0]):
+            v = np.mean([x[name]["fid_heldout"] for x in reps], axis=0)
+            lines.append(f"{name:34s} {v[0]:8.4f} {v[1]:8.4f}")
     lines += ["", "raw features against the ground-truth crops, per group: mean shift (in real stds) / std ratio / "
               "frame-to-frame-change std ratio"]
     lines.append(f"{'row':34s} " + " ".join(f"{g:>17s}" for g in GROUPS))
@@ -153,6 +177,8 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=None)
     ap.add_argument("--stop", choices=("any", "mean"), default=None)
     ap.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
+    ap.add_argument("--top-k", type=int, default=None, metavar="K",
+                    help="sample among the K most likely ids only (0 = every id; default: the checkpoint's)")
     ap.add_argument("--rows", default="real,vq,gen,gen-gt",
                     help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length)")
     ap.add_argument("--threads", type=int, default=1)
@@ -162,23 +188,24 @@ def main(argv=None) -> int:
     if not a.rows or any(r not in keys for r in a.rows.split(",")):
         ap.error(f"--rows is {a.rows!r}; expected a comma list of {', '.join(keys)}")
     rows = tuple(keys[r] for r in a.rows.split(","))
-    if not a.temperature > 0:
-        ap.error(f"--temperature is {a.temperature}; expected a number > 0")
+    try:
+        how = Sampling(top_k=a.top_k, temperature=a.temperature, stop=a.stop, guidance=a.guidance)
+    except PromptError as exc:         # one line naming the flag
+        ap.error(str(exc))
     with torch_threads(a.threads):
         bundle = S.load_bundle(a.checkpoint)
-        extra = bundle.extra or {}
-        guidance, stop = guidance_scale(extra, a.guidance, a.checkpoint), stop_rule(extra, a.stop)
         evaluator = CorpusEvaluator.load(a.evaluator) if a.evaluator else shipped_evaluator()
         items = load_test_items(a.dataset, "test")
         vq = S.VQReconSource(bundle)
-        gen = S.CheckpointGenerator(bundle, stop=stop, guidance=guidance, temperature=a.temperature)
-        print(f"{a.checkpoint}: guidance {guidance:g}, stop {stop}, temperature {a.temperature:g}; "
+        gen = S.CheckpointGenerator(bundle, sampling=how, official=False)   # what parco run samples with
+        held = heldout_clips(a.dataset)
+        print(f"{a.checkpoint}: sampling {gen.sampling.label() or 'official'}; "
               f"{len(items)} test items; evaluator {evaluator.name}; {a.replications} replications", flush=True)
-        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows)
+        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held)
     print(table(reps))
     if a.output:
         with open(a.output, "w") as f:
-            json.dump({"checkpoint": a.checkpoint, "guidance": guidance, "stop": stop, "temperature": a.temperature,
+            json.dump({"checkpoint": a.checkpoint, "sampling": dataclasses.asdict(gen.sampling),
                        "rows": rows, "replications": reps}, f, indent=1, default=float)
     return 0
 

@@ -10,7 +10,8 @@ Seeds and prompts are the same in every row, so rows compare side by side (model
 uses this, not the val loss: docs/results.md, "Session 7").
 
     python benchmarks/part_control.py --dataset /tmp/emb/corpus [--checkpoint A B ...] \\
-        [--guidance 2.5,4] [--stop any,mean] [--seeds 0,1,2] [--prompts 400] [--left-right 100] [-o rows.json]
+        [--guidance 2.5,4] [--stop any,mean] [--top-k 0,10] [--seeds 0,1,2] [--prompts 400] [--left-right 100] \\
+        [-o rows.json]
 """
 from __future__ import annotations
 
@@ -45,12 +46,13 @@ def by_phase(rows: list[dict]) -> dict[int, dict]:
 
 
 def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], dataset: str, n_prompts: int,
-            n_lr: int, classifier: str, log) -> list[dict]:
+            n_lr: int, classifier: str, log, top_ks: tuple[int, ...] = (0,)) -> list[dict]:
     import torch
 
     from parco.eval import part_control as PC
     from parco.eval.part_classifier import PartClassifier
     from parco.eval.sources import CheckpointGenerator, load_bundle
+    from parco.model_zoo import Sampling
 
     torch.set_num_threads(1)
     clf = PartClassifier.load(classifier)
@@ -59,10 +61,10 @@ def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], 
     held = [c for c in test if c.heldout] or test
     pool = PC.left_right_pool(dataset, test)
     encoder, rows = None, []
-    for g, stop in [(g, stop) for g in scales for stop in stops]:
-        row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "seeds": seeds, "part_accuracy": [], "left_right": [],
-               "left_right_swapped": [], "left_right_side": [], "per_part": [], "per_prompt": []}
-        gen = CheckpointGenerator(bundle, encoder=encoder, guidance=g, stop=stop)
+    for g, stop, k in [(g, stop, k) for g in scales for stop in stops for k in top_ks]:
+        row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "seeds": seeds, "part_accuracy": [],
+               "left_right": [], "left_right_swapped": [], "left_right_side": [], "per_part": [], "per_prompt": []}
+        gen = CheckpointGenerator(bundle, encoder=encoder, sampling=Sampling(guidance=g, stop=stop, top_k=k))
         encoder = gen.encoder
         for seed in seeds:
             t0 = time.time()
@@ -75,7 +77,7 @@ def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], 
                 row["left_right"].append(lr["success"])
                 row["left_right_swapped"].append(lr["success_swapped_only"])
                 row["left_right_side"].append(lr["success_side_only"])
-            log(f"{ckpt} guidance {g} stop {stop} seed {seed}: part accuracy {pa['part_accuracy']:.3f}"
+            log(f"{ckpt} guidance {g} stop {stop} top-k {k} seed {seed}: part accuracy {pa['part_accuracy']:.3f}"
                 + (f", left-right {row['left_right'][-1]:.2f}" if n_lr else "") + f" ({time.time() - t0:.0f} s)")
         row["phases"] = by_phase(row.pop("per_prompt"))
         row["per_part"] = {p: float(np.mean([d[p] for d in row["per_part"]])) for p in row["per_part"][0]}
@@ -87,13 +89,14 @@ def table(rows: list[dict]) -> str:
     def cell(xs, fmt):
         return (" / ".join(fmt.format(x) for x in xs) + " = " + fmt.format(np.mean(xs))) if xs else "-"
 
-    lines = ["| checkpoint | guidance | stop | held-out part accuracy (per seed = mean) | left-right strict | swapped only "
-             "| side only | Root / R_Leg / L_Leg / Backbone / R_Arm / L_Arm | 1- / 2- / 3-phase prompts (extra actions) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| checkpoint | guidance | stop | top-k | held-out part accuracy (per seed = mean) | left-right strict "
+             "| swapped only | side only | Root / R_Leg / L_Leg / Backbone / R_Arm / L_Arm | 1- / 2- / 3-phase prompts (extra actions) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pp = " / ".join(f"{v:.2f}" for v in r["per_part"].values())
         ph = " / ".join(f"{d['part_accuracy']:.3f} ({d['extra_per_prompt']:.2f})" for d in r["phases"].values())
-        lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {r['stop']} | {cell(r['part_accuracy'], '{:.3f}')} | "
+        lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {r['stop']} | {r.get('top_k') or '-'} | "
+                     f"{cell(r['part_accuracy'], '{:.3f}')} | "
                      f"{cell(r['left_right'], '{:.2f}')} | {cell(r['left_right_swapped'], '{:.2f}')} | "
                      f"{cell(r['left_right_side'], '{:.2f}')} | {pp} | {ph} |")
     return "\n".join(lines)
@@ -109,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--guidance", type=_floats, default=[2.5], help="comma-separated scales (default 2.5)")
     ap.add_argument("--stop", type=lambda v: v.split(","), default=["any"],
                     help="comma-separated stop rules, any (official, default) and/or mean")
+    ap.add_argument("--top-k", type=_ints, default=[0],
+                    help="comma-separated top-k values, 0 = sample from every code (default 0)")
     ap.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
     ap.add_argument("--prompts", type=int, default=400, help="held-out prompts per seed (default 400)")
     ap.add_argument("--left-right", type=int, default=100, help="left-right pairs per seed (0 = skip; default 100)")
@@ -118,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     if bad := [x for x in args.stop if x not in STOP_RULES]:
         print(f"part_control: --stop {','.join(bad)}: expected one or more of {', '.join(STOP_RULES)}", file=sys.stderr)
         return 2
+    if any(k < 0 for k in args.top_k):
+        print(f"part_control: --top-k {args.top_k}: expected integers >= 0 (0 = no top-k)", file=sys.stderr)
+        return 2
     if not (Path(args.dataset) / "test.txt").is_file():
         print(f"part_control: --dataset {args.dataset} has no test.txt; expected a corpus folder "
               "(parco corpus build DIR)", file=sys.stderr)
@@ -125,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     rows = [r for ck in args.checkpoint
             for r in measure(ck, args.guidance, args.stop, args.seeds, args.dataset, args.prompts, args.left_right,
-                             args.classifier, log)]
+                             args.classifier, log, tuple(args.top_k))]
     print(table(rows))
     if args.output:
         args.output.write_text(json.dumps(rows, indent=1))

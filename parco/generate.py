@@ -4,9 +4,9 @@ Options: ``--seed N`` (categorical sampling is reproducible per seed), ``--lengt
 (seconds, 1-10; the End token is suppressed until then and the sample stops there),
 ``--checkpoint DIR`` (default: the embedded model), ``--text-feature FEAT.npy`` (a
 precomputed condition vector used instead of the text encoder), ``--greedy``, ``--top-k K``,
-``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``; default the
-checkpoint's recommended one, "any" when it names none),
-``--guidance S`` (classifier-free guidance scale; default the checkpoint's recommended one, 1 = off),
+``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``),
+``--guidance S`` (classifier-free guidance scale, 1 = off); ``--top-k``, ``--stop`` and ``--guidance`` default to
+the checkpoint's recommended ones (``model_zoo.Sampling``; the official sampler's where it names none),
 ``--candidates N`` (N samples in one batch, the best text match of the shipped corpus evaluator
 is kept; clips under 1 s last), ``--save-tokens TOKENS.npz`` (the sampled ids per part, official
 part order, schema ``ParcoSampleTokens/1``: one (L,) int64 array per part name, ``parts``, ``length``).
@@ -41,7 +41,7 @@ def _since_process_start() -> float | None:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    from parco.model_zoo import DEFAULT_STOP, add_sampling_arguments
+    from parco.model_zoo import add_sampling_arguments
 
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("text", help="motion description, e.g. \"a person waves with the right hand\"")
@@ -51,7 +51,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, metavar="DIR", help="checkpoint directory (default: embedded)")
     p.add_argument("--clip-dir", default=None, help="local CLIP ViT-B/32 directory for CLIP checkpoints")
     p.add_argument("--text-feature", default=None, metavar="FEAT.npy", help="precomputed condition (dim,)")
-    add_sampling_arguments(p, stop=f"the checkpoint's recommended rule ({DEFAULT_STOP} when it names none)")
+    add_sampling_arguments(p)
     p.add_argument("--candidates", type=int, default=1, metavar="N",
                    help="sample N motions in one batch and keep the one the shipped corpus evaluator matches best "
                         "with the text (clips under 1 s last; parco.pipeline.candidate_match). Default 1")
@@ -78,7 +78,7 @@ def _load_feature(path: str):
     return feat.reshape(-1)
 
 
-def _best_candidate(model, text: str, args):
+def _best_candidate(model, text: str, args, how):
     """``args.candidates`` samples in one batch; the best text match of the shipped corpus evaluator wins,
     clips shorter than ``parco.pipeline.MIN_CANDIDATE_S`` last.  A ``Generation`` with ``candidate``/``match``."""
     from parco.model_zoo import Generation, fresh_seed
@@ -86,8 +86,7 @@ def _best_candidate(model, text: str, args):
 
     t0 = time.perf_counter()
     seed = args.seed if args.seed is not None else fresh_seed()
-    pool = model.generate_batch(text, args.candidates, seed=seed, length_s=args.length, top_k=args.top_k,
-                                temperature=args.temperature, stop=args.stop, guidance=args.guidance)
+    pool = model.generate_batch(text, args.candidates, seed=seed, length_s=args.length, sampling=how)
     t1 = time.perf_counter()
     match = candidate_match(text, pool, args.checkpoint)
     if match is None:
@@ -99,7 +98,7 @@ def _best_candidate(model, text: str, args):
 
 
 def main(args: argparse.Namespace) -> int:
-    from parco.model_zoo import check_sampling_arguments, clean_prompt, length_tokens
+    from parco.model_zoo import Sampling, clean_prompt, length_tokens
 
     started = _since_process_start()
     t0 = time.perf_counter()
@@ -112,7 +111,7 @@ def main(args: argparse.Namespace) -> int:
         if warning:
             print(f"parco generate: warning: {warning}", file=sys.stderr)
     length_tokens(args.length, 20.0, 4, 50)  # range check before the (slower) model load
-    check_sampling_arguments(args)
+    how = Sampling.from_args(args)
     if args.candidates < 1:
         raise ParcoError(f"--candidates must be >= 1 (1 = a single sample), got {args.candidates}")
     if args.candidates > 1 and (args.greedy or args.text_feature or args.save_tokens):
@@ -134,11 +133,9 @@ def main(args: argparse.Namespace) -> int:
         model.encoder.encode(["warm up"])  # load the text model now so "load" and "encode" split cleanly
     t_load = time.perf_counter() - t0
     if args.candidates > 1:
-        gen = _best_candidate(model, text, args)
+        gen = _best_candidate(model, text, args, how)
     else:
-        gen = model.generate_full(text, seed=args.seed, length_s=args.length, greedy=args.greedy, cond=cond,
-                                  top_k=args.top_k, temperature=args.temperature, stop=args.stop,
-                                  guidance=args.guidance)
+        gen = model.generate_full(text, seed=args.seed, length_s=args.length, cond=cond, sampling=how)
     gen.motion.save(args.out)
     if args.save_tokens:
         import numpy as np
@@ -149,10 +146,8 @@ def main(args: argparse.Namespace) -> int:
         save_npz(args.save_tokens, TOKENS_SCHEMA, arrays | {"parts": np.array(list(gen.tokens)),
                                                            "length": len(next(iter(gen.tokens.values())))})
     m = gen.motion
-    scale = model.guidance(args.guidance)
-    rule = model.stop_rule(args.stop)
-    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (f", guidance {scale:g}" if scale != 1.0 else "") \
-        + (f", stop {rule}" if rule != "any" else "")
+    label = model.sampling(how).label()
+    seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (f", {label}" if label else "")
     pick = (f", candidate {gen.candidate} of {args.candidates}, text match "
             + " / ".join(f"{x:.3f}" for x in gen.match)) if gen.candidate is not None else ""
     print(f"wrote {args.out}: {m.n_frames} frames, {m.duration_s:.1f} s at {m.fps:g} fps ({seed}{pick})")

@@ -31,7 +31,7 @@ MAX_PROMPT_CHARS = 1000  # longer prompts are cut at a word boundary (with a war
 MIN_LENGTH_S, MAX_LENGTH_S = 1.0, 10.0
 FPS = {"humanml3d": 20.0, "kit": 12.5}
 # the sampler's stop rules (``parco.sampling.sample``); ``parco generate``, ``parco run`` and ``TextToMotion`` use the
-# checkpoint's recommended one (``extra["stop"]``, ``stop_rule``), DEFAULT_STOP (the official rule) when it names
+# checkpoint's recommended one (``extra["stop"]``, ``Sampling.resolve``), DEFAULT_STOP (the official rule) when it names
 # none; ``parco eval`` keeps the official rule unless told (docs/results.md, "Session 3" and "Session 8")
 STOP_RULES = ("any", "mean")
 DEFAULT_STOP = "any"
@@ -94,28 +94,24 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
     return int(min(max(round(length_s * fps / rate), 1), max_tokens))
 
 
-def add_sampling_arguments(parser, guidance: str = "the checkpoint's", stop: str = "the checkpoint's") -> None:
-    """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group). ``--stop``
-    and ``--guidance`` default to None; ``guidance`` and ``stop`` say in the help what None means to the caller."""
+def add_sampling_arguments(parser, official: bool = False) -> None:
+    """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group); read them with
+    ``Sampling.from_args``. ``--top-k``, ``--stop`` and ``--guidance`` default to None: the checkpoint's
+    recommendation, or with ``official`` the official sampler's value (``Sampling.resolve``)."""
+    said = (lambda off, rec: f"Default: {off} (official)") if official else \
+        (lambda off, rec: f"Default: the checkpoint's recommended {rec} ({off} when it names none)")
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
-    parser.add_argument("--top-k", type=int, default=None, help="categorical sampling from the k best ids only")
+    parser.add_argument("--top-k", type=int, default=None, metavar="K",
+                        help="categorical sampling from the K most likely ids only (0 = from every id). "
+                             + said("0", "K"))
     parser.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
     parser.add_argument("--stop", default=None, choices=list(STOP_RULES),
                         help="stop rule: any (official: a sample ends when any part draws End) or mean (one End "
-                             f"draw per step from the part-averaged End probability; parco.sampling.sample). "
-                             f"Default: {stop}")
+                             "draw per step from the part-averaged End probability; parco.sampling.sample). "
+                             + said(DEFAULT_STOP, "rule"))
     parser.add_argument("--guidance", type=float, default=None, metavar="S",
                         help="classifier-free guidance scale (1 = off, the official sampler; needs a model trained "
-                             f"with --cond-drop). Default: {guidance}")
-
-
-def check_sampling_arguments(args) -> None:
-    """One-line ``PromptError`` for a bad ``--top-k`` or ``--temperature``."""
-    if args.top_k is not None and args.top_k < 1:
-        raise PromptError(f"--top-k must be >= 1, got {args.top_k}")
-    if not args.temperature > 0:
-        raise PromptError(f"--temperature must be > 0, got {args.temperature}")
-    check_guidance(getattr(args, "guidance", None))
+                             "with --cond-drop). " + said("1", "scale"))
 
 
 def check_guidance(guidance: float | None) -> None:
@@ -126,27 +122,85 @@ def check_guidance(guidance: float | None) -> None:
         raise PromptError(f"--guidance must be a finite scale >= 0 (1 = off), got {guidance}")
 
 
-def guidance_scale(extra: dict, guidance: float | None, name: str) -> float:
-    """The guidance scale to sample with: ``guidance``, or the checkpoint's recommended one (``extra["guidance"]``,
-    set when a model trained with null conditions is shipped; 1 = off). ``PromptError`` when a scale other than 1
-    is asked of a checkpoint trained without null conditions (``extra["cond_drop"]`` absent or 0)."""
-    if guidance is None:
-        return float(extra.get("guidance", 1.0))
-    check_guidance(guidance)
-    if guidance != 1.0 and not float(extra.get("cond_drop", 0.0)) > 0:
-        raise PromptError(f"guidance {guidance:g} needs a model trained with null conditions (parco train t2m "
-                          f"--cond-drop); {name or 'this checkpoint'} was not (use --guidance 1)")
-    return float(guidance)
+@dataclass(frozen=True)
+class Sampling:
+    """How tokens are drawn (``parco.sampling.sample``'s options), as one value from the flags (``from_args``)
+    through ``TextToMotion``, ``parco run`` and the evaluation's ``CheckpointGenerator``.
 
+    ``top_k``, ``stop`` and ``guidance`` left None are filled by ``resolve``: with the checkpoint's recommendation
+    (``extra["top_k" | "stop" | "guidance"]``, recorded when a model is shipped: docs/training.md), or with
+    ``official=True`` with the official sampler's values (every id, stop rule "any", guidance 1), which
+    ``parco eval`` uses unless told. ``top_k`` 0 = sample from every id. Values are checked on construction
+    (one-line ``PromptError``)."""
 
-def stop_rule(extra: dict, stop: str | None) -> str:
-    """The stop rule to sample with: ``stop``, or the checkpoint's recommended one (``extra["stop"]``, set when a
-    model is shipped; ``DEFAULT_STOP``, the official rule, when absent). ``PromptError`` for an unknown rule."""
-    rule = stop if stop is not None else str(extra.get("stop", DEFAULT_STOP))
-    if rule not in STOP_RULES:
-        source = "--stop" if stop is not None else 'the checkpoint\'s extra["stop"]'
-        raise PromptError(f"{source} is {rule!r}; expected one of {', '.join(STOP_RULES)}")
-    return rule
+    greedy: bool = False
+    top_k: int | None = None
+    temperature: float = 1.0
+    stop: str | None = None
+    guidance: float | None = None
+
+    def __post_init__(self):
+        if self.top_k is not None and (isinstance(self.top_k, bool) or not isinstance(self.top_k, (int, np.integer))
+                                       or self.top_k < 0):
+            raise PromptError(f"--top-k must be an integer >= 0 (0 = every id), got {self.top_k!r}")
+        try:
+            ok = bool(np.isfinite(self.temperature) and self.temperature > 0)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise PromptError(f"--temperature must be a number > 0, got {self.temperature!r}")
+        if self.stop is not None and self.stop not in STOP_RULES:
+            raise PromptError(f"--stop is {self.stop!r}; expected one of {', '.join(STOP_RULES)}")
+        check_guidance(self.guidance)
+
+    @classmethod
+    def from_args(cls, args) -> "Sampling":
+        """The flags of ``add_sampling_arguments`` (checked)."""
+        return cls(greedy=bool(args.greedy), top_k=args.top_k, temperature=float(args.temperature), stop=args.stop,
+                   guidance=args.guidance)
+
+    @property
+    def resolved(self) -> bool:
+        return None not in (self.top_k, self.stop, self.guidance)
+
+    def resolve(self, extra: dict | None, name: str = "", official: bool = False) -> "Sampling":
+        """Every None filled (see the class doc). ``PromptError`` when guidance other than 1 is asked of a model
+        trained without null conditions (``extra["cond_drop"]`` absent or 0), or the checkpoint's recommendation
+        is unusable."""
+        extra = extra or {}
+        where = f"{name or 'the checkpoint'}'s extra"
+        if self.guidance is not None:
+            guidance = float(self.guidance)
+            if guidance != 1.0 and not float(extra.get("cond_drop", 0.0)) > 0:
+                raise PromptError(f"guidance {guidance:g} needs a model trained with null conditions (parco train t2m "
+                                  f"--cond-drop); {name or 'this checkpoint'} was not (use --guidance 1)")
+        else:
+            guidance = 1.0 if official else float(extra.get("guidance", 1.0))
+        stop = self.stop if self.stop is not None else \
+            DEFAULT_STOP if official else str(extra.get("stop", DEFAULT_STOP))
+        if stop not in STOP_RULES:
+            raise PromptError(f'{where}["stop"] is {stop!r}; expected one of {", ".join(STOP_RULES)}')
+        top_k = self.top_k if self.top_k is not None else 0 if official else extra.get("top_k", 0)
+        if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 0:
+            raise PromptError(f'{where}["top_k"] is {top_k!r}; expected an integer >= 0')
+        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance)
+
+    def options(self) -> dict:
+        """``parco.sampling.sample`` keywords (a resolved value only)."""
+        if not self.resolved:
+            raise ValueError(f"{self} is not resolved (Sampling.resolve)")
+        return {"greedy": self.greedy, "top_k": self.top_k or None, "temperature": self.temperature,
+                "stop": self.stop, "guidance": self.guidance}
+
+    def label(self) -> str:
+        """What differs from the official sampler, e.g. "guidance 3, stop mean, top-k 10" ("" when nothing; top-k and
+        temperature only for categorical sampling, greedy decoding ignores them)."""
+        draws = not self.greedy
+        parts = [f"guidance {self.guidance:g}" if self.guidance not in (None, 1.0) else "",
+                 f"stop {self.stop}" if self.stop not in (None, DEFAULT_STOP) else "",
+                 f"top-k {self.top_k}" if self.top_k and draws else "",
+                 f"temperature {self.temperature:g}" if self.temperature != 1.0 and draws else ""]
+        return ", ".join(p for p in parts if p)
 
 
 def fresh_seed() -> int:
@@ -197,32 +251,27 @@ class TextToMotion:
             raise ParcoError(f"text encoder gives {cond.shape[1]} values, the transformer expects {self.cond_dim}")
         return cond
 
-    def guidance(self, guidance: float | None = None) -> float:
-        """The guidance scale a call with ``guidance`` samples with (None: the checkpoint's recommended one)."""
-        return guidance_scale(self.ckpt.extra or {}, guidance, self.name)
-
-    def stop_rule(self, stop: str | None = None) -> str:
-        """The stop rule a call with ``stop`` samples with (None: the checkpoint's recommended one)."""
-        return stop_rule(self.ckpt.extra or {}, stop)
+    def sampling(self, sampling: Sampling | None = None) -> Sampling:
+        """What a call with ``sampling`` samples with: its None fields filled with this checkpoint's recommended
+        top-k, stop rule and guidance scale (``Sampling.resolve``; ``None``: all of them)."""
+        return (sampling or Sampling()).resolve(self.ckpt.extra, self.name)
 
     def generate(self, text: str, *, seed: int | None = None, length_s: float | None = None,
-                 stop: str | None = None) -> object:
+                 sampling: Sampling | None = None) -> object:
         """Prompt -> ``HumanMotion`` (categorical sampling, reproducible for a given seed)."""
-        return self.generate_full(text, seed=seed, length_s=length_s, stop=stop).motion
+        return self.generate_full(text, seed=seed, length_s=length_s, sampling=sampling).motion
 
-    def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, greedy: bool = False,
-                      cond=None, top_k: int | None = None, temperature: float = 1.0, stop: str | None = None,
-                      guidance: float | None = None) -> Generation:
+    def generate_full(self, text, *, seed: int | None = None, length_s: float | None = None, cond=None,
+                      sampling: Sampling | None = None) -> Generation:
         """One sample of ``text`` (or of the condition vector ``cond``, the text then only labels it) with
-        tokens, seed and a timing split. Options as for ``parco.sampling.sample``; ``guidance=None`` and
-        ``stop=None`` are the checkpoint's recommended scale and stop rule (``guidance``, ``stop_rule``)."""
+        tokens, seed and a timing split. ``sampling``: how (None fields, or None: the checkpoint's recommendation;
+        ``TextToMotion.sampling``)."""
         import torch
 
         text, warning = clean_prompt(text) if cond is None else (str(text or ""), None)
         if warning:
             warnings.warn(warning, stacklevel=2)
-        n_tok, scale = self._length_and_scale(length_s, guidance)
-        stop = self.stop_rule(stop)
+        n_tok, how = self._length_and_sampling(length_s, sampling)
         timings = {}
         t0 = time.perf_counter()
         if cond is None:
@@ -233,43 +282,41 @@ class TextToMotion:
                 raise PromptError(f"text feature has {cond.shape[1]} values; this checkpoint expects {self.cond_dim}")
         timings["encode_text_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        res, seed = self._sample(cond, n_tok, scale, None if greedy else seed, greedy=greedy, top_k=top_k,
-                                 temperature=temperature, stop=stop)
+        res, seed = self._sample(cond, n_tok, how, seed)
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
-        motion = self._decode(ids, text, seed, scale, stop)
+        motion = self._decode(ids, text, seed, how)
         timings["decode_s"] = time.perf_counter() - t0
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
         return Generation(motion, tokens, seed, timings)
 
     def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
-                       top_k: int | None = None, temperature: float = 1.0, stop: str | None = None,
-                       guidance: float | None = None) -> list:
+                       sampling: Sampling | None = None) -> list:
         """``n`` ``HumanMotion`` samples of one prompt from one batched sampling call (categorical,
         reproducible for a given seed; sample 0 is not ``generate(seed=...)``: the batch draws its own stream).
-        ``top_k``, ``temperature``, ``stop``, ``guidance``: as for ``generate_full``."""
+        ``sampling``: as for ``generate_full`` (greedy is refused: the samples would be identical)."""
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise PromptError(f"number of samples must be an integer >= 1, got {n!r}")
+        if sampling is not None and sampling.greedy:
+            raise PromptError("several samples of one prompt need categorical sampling, not greedy")
         text, warning = clean_prompt(text)
         if warning:
             warnings.warn(warning, stacklevel=2)
-        n_tok, scale = self._length_and_scale(length_s, guidance)
-        stop = self.stop_rule(stop)
-        res, seed = self._sample(self.condition(text).repeat(n, 1), n_tok, scale, seed, greedy=False, top_k=top_k,
-                                 temperature=temperature, stop=stop)
+        n_tok, how = self._length_and_sampling(length_s, sampling)
+        res, seed = self._sample(self.condition(text).repeat(n, 1), n_tok, how, seed)
         out = []
         for b in range(n):
-            m = self._decode(res.decode_ids(b), text, seed, scale, stop)
+            m = self._decode(res.decode_ids(b), text, seed, how)
             out.append(dataclasses.replace(m, source=m.source[:-1] + f", candidate {b} of {n})"))
         return out
 
-    def _length_and_scale(self, length_s: float | None, guidance: float | None) -> tuple[int | None, float]:
-        """Requested length in tokens (None: the model decides) and the guidance scale; checked before any work."""
+    def _length_and_sampling(self, length_s: float | None, sampling: Sampling | None) -> tuple[int | None, Sampling]:
+        """Requested length in tokens (None: the model decides) and the resolved sampling; checked before any work."""
         return length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens), \
-            self.guidance(guidance)
+            self.sampling(sampling)
 
-    def _sample(self, cond, n_tok: int | None, scale: float, seed: int | None, *, greedy: bool, **options):
+    def _sample(self, cond, n_tok: int | None, how: Sampling, seed: int | None):
         """``parco.sampling.sample`` of ``cond`` at the requested length; categorical draws from ``seed`` (a fresh
         one when None, returned). Returns (result, seed or None when greedy)."""
         import torch
@@ -277,16 +324,16 @@ class TextToMotion:
         from parco.sampling import sample
 
         gen = None
-        if not greedy:
+        if not how.greedy:
             seed = int(seed) if seed is not None else fresh_seed()
             gen = torch.Generator().manual_seed(seed)
         with torch.no_grad():
-            res = sample(self.transformer, cond, greedy=greedy, generator=gen, guidance=scale,
+            res = sample(self.transformer, cond, generator=gen,
                          max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
-                         min_tokens=n_tok or 0, **options)
-        return res, (None if greedy else seed)
+                         min_tokens=n_tok or 0, **how.options())
+        return res, (None if how.greedy else seed)
 
-    def _decode(self, ids, text: str, seed, guidance: float = 1.0, stop: str = DEFAULT_STOP):
+    def _decode(self, ids, text: str, seed, how: Sampling):
         import torch
 
         from parco.features import decode
@@ -299,9 +346,9 @@ class TextToMotion:
         feats = merged * self.ckpt.std + self.ckpt.mean  # (T, D) de-normalised
         joints = decode(feats, self.dataset)
         skeleton = "smpl22" if self.dataset == "humanml3d" else "mmm21"
+        label = how.label()
         source = (f"parco generate ({self.name or 'checkpoint'}, " + (f"seed {seed}" if seed is not None else "greedy")
-                  + (f", guidance {guidance:g}" if guidance != 1.0 else "")
-                  + (f", stop {stop}" if stop != DEFAULT_STOP else "") + ")")
+                  + (f", {label}" if label else "") + ")")
         return HumanMotion(joints=joints, fps=self.fps, skeleton=skeleton, text=text, features=feats, source=source)
 
 

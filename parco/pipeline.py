@@ -95,18 +95,19 @@ def load_model(checkpoint: str | Path | None = None):
 
 def generate(text: str, *, seed: int | None = None, length_s: float | None = None,
              checkpoint: str | Path | None = None, clean_feet: bool = True, robot="default",
-             candidates: int = 1, guidance: float | None = None):
+             candidates: int = 1, sampling=None):
     """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
     (``cleanup``) unless ``clean_feet=False``.  ``candidates > 1`` samples that many in one batch
     and returns the one ``select_candidate`` ranks first with ``candidate_match`` (cleaned; needs ``clean_feet``).
-    ``guidance``: classifier-free guidance scale (None: the checkpoint's recommended one; ``TextToMotion.guidance``)."""
+    ``sampling``: a ``model_zoo.Sampling`` (None, or its None fields: the checkpoint's recommended top-k, stop rule and
+    guidance scale; ``TextToMotion.sampling``)."""
     if candidates > 1:
         if not clean_feet:
             raise BridgeError("candidates > 1 ranks cleaned motions; it needs clean_feet=True")
         pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint,
-                                   guidance=guidance)
+                                   sampling=sampling)
         return select_candidate(pool, robot, match=candidate_match(text, pool, checkpoint))[1]
-    motion = load_model(checkpoint).generate_full(text, seed=seed, length_s=length_s, guidance=guidance).motion
+    motion = load_model(checkpoint).generate_full(text, seed=seed, length_s=length_s, sampling=sampling).motion
     return cleanup(motion, robot)[0] if clean_feet else motion
 
 
@@ -119,14 +120,15 @@ RUN_CANDIDATES = 4
 
 
 def generate_candidates(text: str, n: int, *, seed: int | None = 0, length_s: float | None = None,
-                        checkpoint: str | Path | None = None, guidance: float | None = None) -> list:
+                        checkpoint: str | Path | None = None, sampling=None) -> list:
     """``n`` raw ``HumanMotion`` samples of one prompt from one batched sampling call (seeded;
-    candidate 0 is not the single-sample result of the same seed: the batch draws its own stream)."""
+    candidate 0 is not the single-sample result of the same seed: the batch draws its own stream). ``sampling``: as
+    for ``generate``."""
     from parco.model_zoo import PromptError
 
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise PromptError(f"candidates must be >= 1, got {n}")
-    return load_model(checkpoint).generate_batch(text, n, seed=seed, length_s=length_s, guidance=guidance)
+    return load_model(checkpoint).generate_batch(text, n, seed=seed, length_s=length_s, sampling=sampling)
 
 
 # A candidate whose support distance exceeds the pool's best by more than this is "unbalanced" and ranked
@@ -299,7 +301,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         baud: int = 2_000_000, seed: int | None = 0, length_s: float | None = None, balance: bool = True,
         render: bool = False, checkpoint: str | Path | None = None, force: bool = False,
         realtime: bool = True, clean_feet: bool = True, candidates: int | None = None,
-        guidance: float | None = None, echo: Callable[[str], None] | None = print) -> RunResult:
+        sampling=None, echo: Callable[[str], None] | None = print) -> RunResult:
     """Run every stage, writing all contracts into ``out_dir``; raise ``StageFailed`` at the first failure.
 
     ``motion.npz`` is the motion that was retargeted: with ``clean_feet`` (default) the stance
@@ -310,16 +312,17 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     of that ranking replaces it, files included, until one passes (``StageFailed`` when none does;
     ``RunResult.candidates`` and ``report.json`` ``extra.candidate`` say which was used and why the
     others failed; ``force`` keeps the first).  Default ``RUN_CANDIDATES`` with the cleanup, 1 without.
-    ``guidance``: as for ``generate``."""
+    ``sampling``: as for ``generate``."""
     if candidates is None:
         candidates = RUN_CANDIDATES if clean_feet else 1
     if not (isinstance(candidates, int) and candidates >= 1):
         raise BridgeError(f"--candidates is {candidates!r}; expected a whole number >= 1 (1 = a single sample)")
     if candidates > 1 and not clean_feet:
         raise BridgeError("--candidates ranks cleaned motions; drop --no-foot-cleanup or use --candidates 1")
-    from parco.model_zoo import check_guidance, check_length, clean_prompt
+    from parco.model_zoo import Sampling, check_length, clean_prompt
 
-    check_guidance(guidance)
+    if sampling is not None and not isinstance(sampling, Sampling):
+        raise BridgeError(f"sampling is {sampling!r}; expected a parco.model_zoo.Sampling or None")
     clean_prompt(text)            # bad input fails here, before the run directory exists
     check_length(length_s)
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
@@ -356,11 +359,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     def do_generate():
         if candidates > 1:
             pool = generate_candidates(text, candidates, seed=seed, length_s=length_s, checkpoint=checkpoint,
-                                       guidance=guidance)
+                                       sampling=sampling)
             frames = "/".join(str(m.n_frames) for m in pool)
             return pool, f"{candidates} candidates in one batch, {frames} frames", True
         motion = generate(text, seed=seed, length_s=length_s, checkpoint=checkpoint, clean_feet=False,
-                          guidance=guidance)
+                          sampling=sampling)
         path = out / ("motion_raw.npz" if clean_feet else "motion.npz")
         motion.save(path)
         result.files["motion_raw" if clean_feet else "motion"] = path
@@ -573,12 +576,15 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
+    from parco.model_zoo import Sampling
+
     port = None if args.stream == "none" else args.stream
     try:
+        sampling = Sampling(guidance=args.guidance)       # a bad --guidance: one line before any work
         run(args.text, out_dir=args.out, robot=args.robot, port=port, baud=args.baud, seed=args.seed,
             length_s=args.length, balance=not args.no_balance, render=args.render, checkpoint=args.checkpoint,
             force=args.force, clean_feet=not args.no_foot_cleanup, candidates=args.candidates,
-            guidance=args.guidance)
+            sampling=sampling)
     except StageFailed as exc:
         print(f"parco run: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -18,6 +18,7 @@ checkpoint supports), or ``none``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -53,7 +54,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER), help="part classifier (.safetensors)")
     g = p.add_argument_group("sampling of the generated motions (default: the official protocol, categorical, "
                              "temperature 1, no top-k, a sample stops when any part draws End)")
-    add_sampling_arguments(g, guidance="1 (official)", stop="any (official)")
+    add_sampling_arguments(g, official=True)
     g.add_argument("--rerank", type=int, default=1, metavar="N",
                    help="part control only: N candidates per prompt, the one the product pipeline keeps "
                         "(parco.pipeline.select_candidate with the corpus evaluator's text match)")
@@ -135,7 +136,8 @@ def _sources(args, bundle):
             out.append(S.VQReconSource(bundle))
         elif name == "model":
             if bundle.transformer is not None:
-                out.append(S.ModelSource(S.CheckpointGenerator(bundle, **sampling_options(args)), name=args.model_name))
+                out.append(S.ModelSource(S.CheckpointGenerator(bundle, sampling=sampling_of(args)),
+                                         name=args.model_name))
             elif args.source != "auto":
                 raise ParcoError(f"{args.checkpoint}: no transformer in this checkpoint; --source model is impossible")
         else:
@@ -143,32 +145,44 @@ def _sources(args, bundle):
     return out
 
 
-def sampling_options(args) -> dict:
-    """``CheckpointGenerator`` keywords from the sampling flags (checked: a bad value is a one-line error)."""
-    from parco.model_zoo import check_sampling_arguments
+def sampling_of(args):
+    """The ``model_zoo.Sampling`` of the sampling flags (checked: a bad value is a one-line error); its None fields
+    take the official sampler's values (``CheckpointGenerator``)."""
+    from parco.model_zoo import Sampling
 
-    check_sampling_arguments(args)
     if args.rerank < 1:
         raise ParcoError(f"--rerank must be >= 1 (1 = no reranking), got {args.rerank}")
-    return {"greedy": bool(args.greedy), "top_k": args.top_k, "temperature": float(args.temperature),
-            "stop": args.stop or "any", "guidance": 1.0 if args.guidance is None else float(args.guidance)}
+    return Sampling.from_args(args)
 
 
-def sampling_note(bundle, guidance: float | None, stop: str | None, name) -> str | None:
-    """The line that says eval samples with the official guidance 1 or stop rule "any" where the checkpoint
-    recommends another (flags left at their defaults only; None when nothing differs)."""
-    from parco.model_zoo import guidance_scale, stop_rule
+def sampling_record(args, bundle=None) -> dict:
+    """The sampling the generated rows use, as recorded in the results JSON (resolved when a checkpoint is given)."""
+    how = sampling_of(args)
+    if bundle is not None and bundle.transformer is not None:
+        return dataclasses.asdict(how.resolve(bundle.extra, str(args.checkpoint), official=True))
+    official = {"top_k": 0, "stop": "any", "guidance": 1.0}          # nothing is sampled: the flags as given
+    return {k: official[k] if v is None and k in official else v for k, v in dataclasses.asdict(how).items()}
+
+
+def sampling_note(bundle, sampling, name) -> str | None:
+    """The line that says eval samples with the official value of a setting the checkpoint recommends otherwise
+    (``sampling``'s fields left None only; None when nothing differs)."""
+    from parco.model_zoo import Sampling
 
     if bundle is None or bundle.transformer is None:
         return None
-    extra = bundle.extra or {}
+    sampling = sampling or Sampling()
+    rec = sampling.resolve(bundle.extra, name)
     official, recommended = [], []
-    if guidance is None and (scale := guidance_scale(extra, None, name)) != 1.0:   # the checkpoint's own scale
+    if sampling.guidance is None and rec.guidance != 1.0:
         official.append("guidance 1")
-        recommended.append(f"--guidance {scale:g}")
-    if stop is None and (rule := stop_rule(extra, None)) != "any":
+        recommended.append(f"--guidance {rec.guidance:g}")
+    if sampling.stop is None and rec.stop != "any":
         official.append("stop rule any")
-        recommended.append(f"--stop {rule}")
+        recommended.append(f"--stop {rec.stop}")
+    if sampling.top_k is None and rec.top_k:
+        official.append("every id (no top-k)")
+        recommended.append(f"--top-k {rec.top_k}")
     if not official:
         return None
     return (f"note: sampling with {' and '.join(official)} (the official protocol); {name} recommends "
@@ -187,7 +201,7 @@ def _main(args) -> int:
     from parco.eval import protocol as P
 
     log = _log(args)
-    sampling_options(args)  # a bad sampling flag fails before anything loads
+    sampling_of(args)  # a bad sampling flag fails before anything loads
     results: dict = {"schema": "EvalResults/1", "dataset": str(args.dataset), "split": args.split}
     if args.train_evaluator or args.train_classifier:
         results["training"] = _train(args, log)
@@ -201,9 +215,10 @@ def _main(args) -> int:
     wanted = {"real", "vq", "model"} if args.source == "auto" else set(args.source.split(","))
     needs_model = bool(wanted & {"vq", "model"}) or args.part_accuracy or args.left_right
     bundle = load_bundle(args.checkpoint) if needs_model else None
-    if note := sampling_note(bundle, args.guidance, args.stop, args.checkpoint):
+    if note := sampling_note(bundle, sampling_of(args), args.checkpoint):
         log(note)
-    results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator, "sampling": sampling_options(args)}
+    results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator,
+                "sampling": sampling_record(args, bundle)}
     sources = _sources(args, bundle) if args.source != "none" else []
     if sources:
         evaluator = load_evaluator(args.evaluator, args)
@@ -240,12 +255,12 @@ def _part_control(args, bundle, log) -> dict:
     from parco.eval.sources import CheckpointGenerator, RerankedGenerator, VQReconSource
 
     clf = PartClassifier.load(args.classifier)
-    gen = CheckpointGenerator(bundle, **sampling_options(args))
+    gen = CheckpointGenerator(bundle, sampling=sampling_of(args))
     if args.rerank > 1:  # the product pipeline's pick, reported apart from the model's own numbers
         gen = RerankedGenerator(gen, args.rerank)
     vq = VQReconSource(bundle).reconstruct
     test = PC.load_labelled_clips(args.dataset, args.split, args.dataset_kind)
-    out: dict = {"part_control_sampling": sampling_options(args) | {"rerank": args.rerank}}
+    out: dict = {"part_control_sampling": sampling_record(args, bundle) | {"rerank": args.rerank}}
     if args.part_accuracy:
         held = [c for c in test if c.heldout] or test
         # vq_heldout: the same prompts' real motions through the VQ-VAE (the ceiling of any model on it)

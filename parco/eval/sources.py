@@ -75,8 +75,7 @@ class VQReconSource(_BundleMixin):
 class CheckpointGenerator(_BundleMixin):
     """Text → raw features with a checkpoint's text encoder, transformer and VQ decoder."""
 
-    def __init__(self, bundle, *, greedy: bool = False, top_k: int | None = None, temperature: float = 1.0,
-                 batch: int = 32, encoder=None, stop: str = "any", guidance: float = 1.0):
+    def __init__(self, bundle, *, sampling=None, batch: int = 32, encoder=None, official: bool = True):
         super().__init__(bundle)
         if bundle.transformer is None:
             raise ParcoError("checkpoint has no transformer; it can only be evaluated as VQ reconstructions "
@@ -86,12 +85,13 @@ class CheckpointGenerator(_BundleMixin):
         self.trans = bundle.transformer.eval()
         # encoder: any object with encode(texts) -> (B, cond_dim); default: the checkpoint's own
         self.encoder = encoder or build_text_encoder(bundle.text_encoder or {"kind": "minilm"})
-        self.greedy, self.top_k, self.temperature, self.batch = greedy, top_k, temperature, batch
-        self.stop = stop  # sampler stop rule: "any" (official) or "mean" (opt-in, parco.sampling.sample)
-        from parco.model_zoo import guidance_scale
+        self.batch = batch
+        from parco.model_zoo import Sampling
 
-        # classifier-free guidance scale (1 = off, official); refused for a model trained without null conditions
-        self.guidance = guidance_scale(bundle.extra or {}, guidance, "the evaluated checkpoint")
+        # sampling: a model_zoo.Sampling; its None fields take the official sampler's values (every id, stop rule
+        # "any", guidance 1) or, with official=False, the checkpoint's recommendation (what parco run samples with).
+        # Guidance other than 1 is refused for a model trained without null conditions.
+        self.sampling = (sampling or Sampling()).resolve(bundle.extra, "the evaluated checkpoint", official=official)
 
     @torch.no_grad()
     def generate(self, texts: Sequence[str], rng: np.random.Generator, tokens: int | None = None) -> list[np.ndarray]:
@@ -113,8 +113,7 @@ class CheckpointGenerator(_BundleMixin):
         cond = torch.as_tensor(self.encoder.encode(list(texts)), dtype=torch.float32).repeat_interleave(repeat, 0)
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         fixed = {} if tokens is None else {"min_tokens": int(tokens), "max_tokens": int(tokens)}
-        return sample(self.trans, cond, greedy=self.greedy, top_k=self.top_k, temperature=self.temperature,
-                      generator=gen, stop=self.stop, guidance=self.guidance, **fixed)
+        return sample(self.trans, cond, generator=gen, **self.sampling.options(), **fixed)
 
 
 class RerankedGenerator:

@@ -151,7 +151,7 @@ def test_sampling_flags_are_recorded_and_checked(world, capsys):
     assert json.loads(out.read_text())["sampling"] == {"greedy": False, "top_k": 5, "temperature": 0.7, "stop": "mean",
                                                           "guidance": 1.0}
     capsys.readouterr()
-    for flags, needle in ((["--top-k", "0"], "--top-k"), (["--temperature", "0"], "--temperature"),
+    for flags, needle in ((["--top-k", "-1"], "--top-k"), (["--temperature", "0"], "--temperature"),
                           (["--rerank", "0"], "--rerank")):
         rc = parco_main(["eval", "--checkpoint", str(ckpt), "--dataset", str(root), "--source", "real", "-q"] + flags)
         err = capsys.readouterr().err.strip().splitlines()
@@ -208,19 +208,24 @@ def test_reranked_generator_keeps_the_pick_of_select_candidate(world):
 
 def test_eval_notes_when_it_samples_below_the_checkpoints_recommended_guidance(world):
     from parco.eval.cli import sampling_note
+    from parco.model_zoo import Sampling
     from parco.train.ckpt import load_bundle
 
     _, _, ckpt = world
     plain = load_bundle(ckpt)
     guided = load_bundle(ckpt)
     guided.extra = {"guidance": 2.5, "cond_drop": 0.1}
-    assert "recommends --guidance 2.5," in sampling_note(guided, None, None, "ck")
-    assert sampling_note(guided, 2.5, None, "ck") is None and sampling_note(guided, 1.0, None, "ck") is None
-    assert sampling_note(plain, None, None, "ck") is None and sampling_note(None, None, None, "ck") is None
+    assert "recommends --guidance 2.5," in sampling_note(guided, Sampling(), "ck")
+    assert sampling_note(guided, Sampling(guidance=2.5), "ck") is None
+    assert sampling_note(guided, Sampling(guidance=1.0), "ck") is None
+    assert sampling_note(plain, Sampling(), "ck") is None and sampling_note(None, Sampling(), "ck") is None
     guided.extra |= {"stop": "mean"}
-    note = sampling_note(guided, None, None, "ck")
+    note = sampling_note(guided, None, "ck")
     assert "guidance 1 and stop rule any" in note and "recommends --guidance 2.5 --stop mean," in note
-    assert "recommends --stop mean," in sampling_note(guided, 2.5, None, "ck")
-    assert sampling_note(guided, 2.5, "any", "ck") is None      # both given: nothing to say
+    assert "recommends --stop mean," in sampling_note(guided, Sampling(guidance=2.5), "ck")
+    assert sampling_note(guided, Sampling(guidance=2.5, stop="any"), "ck") is None      # both given: nothing to say
+    guided.extra |= {"top_k": 10}
+    assert "recommends --guidance 2.5 --stop mean --top-k 10," in sampling_note(guided, Sampling(), "ck")
+    assert sampling_note(guided, Sampling(guidance=2.5, stop="any", top_k=0), "ck") is None
     guided.transformer = None   # a VQ-only checkpoint samples nothing
-    assert sampling_note(guided, None, None, "ck") is None
+    assert sampling_note(guided, Sampling(), "ck") is None

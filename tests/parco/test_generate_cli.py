@@ -9,7 +9,7 @@ import torch
 from parco.cli import main as cli
 from parco.config import TransformerConfig, VQConfig
 from parco.contract import load_npz
-from parco.model_zoo import DEFAULT_DIR, PromptError, clean_prompt, load_checkpoint, load_default
+from parco.model_zoo import DEFAULT_DIR, PromptError, Sampling, clean_prompt, load_checkpoint, load_default
 from parco.motion import HumanMotion
 from parco.skeleton import PARTS
 from parco.text import MiniLMEncoder
@@ -65,7 +65,7 @@ def test_seed_reproducible_and_greedy_tokens_saved(ckpt_dir, tmp_path, capsys):
     data = load_npz(toks, "ParcoSampleTokens/1")
     assert [str(p) for p in data["parts"]] == [p.value for p in PARTS]
     assert all(data[p.value].shape == (10,) for p in PARTS) and int(data["length"]) == 10
-    greedy = load_checkpoint(ckpt_dir).generate_full(PROMPT, greedy=True, length_s=2.0)
+    greedy = load_checkpoint(ckpt_dir).generate_full(PROMPT, length_s=2.0, sampling=Sampling(greedy=True))
     assert all(np.array_equal(greedy.tokens[p.value], data[p.value]) for p in PARTS)
 
 
@@ -76,7 +76,7 @@ def test_text_feature_replaces_encoder(ckpt_dir, tmp_path, capsys):
     rc, _, err = _run(capsys, "ignored", "-o", str(tmp_path / "f.npz"), "--checkpoint", str(ckpt_dir),
                       "--text-feature", str(feat), "--greedy", "--length", "2", "--save-tokens", str(tmp_path / "f_t.npz"))
     assert rc == 0, err
-    ref = model.generate_full(PROMPT, greedy=True, length_s=2.0).tokens
+    ref = model.generate_full(PROMPT, length_s=2.0, sampling=Sampling(greedy=True)).tokens
     got = load_npz(tmp_path / "f_t.npz", "ParcoSampleTokens/1")
     assert all(np.array_equal(ref[p.value], got[p.value]) for p in PARTS)
     np.save(feat, np.zeros(10, np.float32))
@@ -118,7 +118,7 @@ def test_candidates_keep_the_best_text_match_of_one_batch(ckpt_dir, tmp_path, ca
                            "--stop", "mean")
     assert rc == 0, err
     assert "candidate" in stdout and "of 3" in stdout and "rank" in err
-    pool = load_default().generate_batch(PROMPT, 3, seed=4, length_s=2.0, stop="mean")
+    pool = load_default().generate_batch(PROMPT, 3, seed=4, length_s=2.0, sampling=Sampling(stop="mean"))
     match = candidate_match(PROMPT, pool)
     best = int(np.argmax(match))
     assert f"candidate {best} of 3" in stdout

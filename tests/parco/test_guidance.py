@@ -2,12 +2,10 @@
 (``test_model_sampling.reference``), and who may use a scale other than 1."""
 from __future__ import annotations
 
-import argparse
-
 import pytest
 import torch
 
-from parco.model_zoo import PromptError, check_sampling_arguments, guidance_scale
+from parco.model_zoo import PromptError, Sampling
 from parco.sampling import sample
 from test_model_sampling import BACKENDS, COND, model, need, reference  # noqa: F401  (model: the sharp-logit fixture)
 
@@ -52,28 +50,21 @@ def test_bad_scales_are_refused(model, bad):
     with pytest.raises(ValueError, match="guidance"):
         sample(model, cond, guidance=bad)
     with pytest.raises(PromptError, match="--guidance"):
-        check_sampling_arguments(argparse.Namespace(top_k=None, temperature=1.0, guidance=bad))
+        Sampling(guidance=bad)
     with pytest.raises(ValueError, match="guidance"):
         sample(model.eval(), cond, guidance=2.0, draft="bf16")
-
-
-def test_scale_other_than_one_needs_a_model_trained_with_null_conditions():
-    assert guidance_scale({}, None, "x") == 1.0                                  # official default
-    assert guidance_scale({"cond_drop": 0.1, "guidance": 2.0}, None, "x") == 2.0  # the shipped recommendation
-    assert guidance_scale({"cond_drop": 0.1}, 3.0, "x") == 3.0
-    assert guidance_scale({}, 1.0, "x") == 1.0
-    with pytest.raises(PromptError, match="--cond-drop"):
-        guidance_scale({"cond_drop": 0.0}, 2.0, "ckpt")
 
 
 def test_the_embedded_model_samples_at_its_recommended_scale_and_says_so():
     from parco.model_zoo import load_default
 
     m = load_default()
-    assert m.guidance() == m.ckpt.extra["guidance"] != 1.0 and m.ckpt.extra["cond_drop"] > 0
-    default = m.generate_full("a person waves with the right hand", seed=1, length_s=2.0)
-    same = m.generate_full("a person waves with the right hand", seed=1, length_s=2.0, guidance=m.guidance())
-    off = m.generate_full("a person waves with the right hand", seed=1, length_s=2.0, guidance=1.0)
+    scale = m.sampling().guidance
+    assert scale == m.ckpt.extra["guidance"] != 1.0 and m.ckpt.extra["cond_drop"] > 0
+    text = "a person waves with the right hand"
+    default = m.generate_full(text, seed=1, length_s=2.0)
+    same = m.generate_full(text, seed=1, length_s=2.0, sampling=Sampling(guidance=scale))
+    off = m.generate_full(text, seed=1, length_s=2.0, sampling=Sampling(guidance=1.0))
     assert all((default.tokens[p] == same.tokens[p]).all() for p in default.tokens)
-    assert f"guidance {m.guidance():g}" in default.motion.source and "guidance" not in off.motion.source
+    assert f"guidance {scale:g}" in default.motion.source and "guidance" not in off.motion.source
     assert any((default.tokens[p] != off.tokens[p]).any() for p in default.tokens)

@@ -86,30 +86,18 @@ def test_mean_rule_rejects_unknown_values_and_draft(model):
         sample(model, cond, stop="mean", draft="int8")
 
 
-def test_the_stop_rule_is_the_checkpoints_recommended_one_unless_given():
-    from parco.model_zoo import PromptError, stop_rule
-
-    assert stop_rule({}, None) == "any"                           # official when the checkpoint names none
-    assert stop_rule({"stop": "mean"}, None) == "mean"            # the shipped recommendation
-    assert stop_rule({"stop": "mean"}, "any") == "any"            # an explicit rule wins
-    with pytest.raises(PromptError, match="--stop is 'first'"):
-        stop_rule({}, "first")
-    with pytest.raises(PromptError, match=r"extra\[\"stop\"\] is 'x'"):
-        stop_rule({"stop": "x"}, None)
-
-
 def test_the_embedded_model_samples_with_its_recommended_stop_rule_and_says_so():
-    from parco.model_zoo import load_default
+    from parco.model_zoo import Sampling, load_default
 
     m = load_default()
-    rule = m.stop_rule()
+    rule = m.sampling().stop
     assert rule == m.ckpt.extra.get("stop", "any")
     other = {"any": "mean", "mean": "any"}[rule]
     text = "a person walks forward, then sits down"
     default = m.generate_full(text, seed=3)
-    same = m.generate_full(text, seed=3, stop=rule)
+    same = m.generate_full(text, seed=3, sampling=Sampling(stop=rule))
     assert all((default.tokens[p] == same.tokens[p]).all() for p in default.tokens)
     assert ("stop mean" in default.motion.source) == (rule == "mean")
-    changed = [m.generate_full(text, seed=s, stop=other) for s in range(3, 6)]
+    changed = [m.generate_full(text, seed=s, sampling=Sampling(stop=other)) for s in range(3, 6)]
     assert any(g.tokens["Root"].shape != d.tokens["Root"].shape or (g.tokens["Root"] != d.tokens["Root"]).any()
                for g, d in zip(changed, [default] + [m.generate_full(text, seed=s) for s in (4, 5)]))
