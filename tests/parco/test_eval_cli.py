@@ -108,9 +108,14 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     bundle = load_bundle(ckpt)
     ev, _ = train_corpus_evaluator(load_test_items(root, "train"), np.load(root / "Mean.npy"),
                                    np.load(root / "Std.npy"), steps=3, batch=16, hidden=16, emb_dim=16, word_dim=8)
-    reps = bench.run(ev, load_test_items(root, "test"), VQReconSource(bundle),
-                     CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8), replications=1)
+    items = load_test_items(root, "test")
+    held = {it.name.split("#")[0] for it in items[::3]}           # a third of the clips "show a held-out composition"
+    reps = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
+                     replications=1, held=held)
     rep = reps[0]
+    assert 0 < rep["ground truth"]["heldout_items"] < len(items)
+    assert all(len(rep[name]["fid_heldout"]) == 2 and min(rep[name]["fid_heldout"]) >= 0 for name in bench.ROWS)
+    assert bench.heldout_clips(root) == set()                       # no heldout.json: no split
     for name in bench.ROWS:
         row = rep[name]
         assert row["fid"] == pytest.approx(row["mean_term"] + row["cov_term"], rel=1e-9, abs=1e-12)
@@ -128,7 +133,7 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     gaps = bench.feature_gaps(bench.pooled(real), mixed)
     assert gaps["root_rot_vel"] == same["root_rot_vel"] and gaps["ric"]["shift"] > 0.5
     assert gaps["vel"]["rough_ratio"] == pytest.approx(0.1 / np.sqrt(2), rel=0.05)   # real steps: std √2
-    assert all(name in bench.table(reps) for name in bench.ROWS)
+    assert all(name in bench.table(reps) for name in bench.ROWS) and "held-out composition" in bench.table(reps)
 
 
 def test_bad_evaluator_spec_is_one_line_error(world, capsys):
