@@ -323,6 +323,9 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
 
     if sampling is not None and not isinstance(sampling, Sampling):
         raise BridgeError(f"sampling is {sampling!r}; expected a parco.model_zoo.Sampling or None")
+    if sampling is not None and sampling.greedy and candidates > 1:
+        raise BridgeError(f"--greedy decodes one motion, {candidates} candidates need categorical sampling; "
+                          "add --candidates 1 or drop --greedy")
     clean_prompt(text)            # bad input fails here, before the run directory exists
     check_length(length_s)
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
@@ -564,9 +567,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         f"when it fails retargeting or the balance check, the next one of that ranking is tried. "
                         f"Default "
                         f"{RUN_CANDIDATES} (1 with --no-foot-cleanup)")
-    p.add_argument("--guidance", type=float, default=None, metavar="S",
-                   help="classifier-free guidance scale of the text model (1 = off; default: the checkpoint's "
-                        "recommended one)")
+    from parco.model_zoo import add_sampling_arguments
+
+    add_sampling_arguments(p.add_argument_group("sampling of the text model (parco generate's flags; --greedy needs "
+                                                "--candidates 1)"))
     p.add_argument("--render", action="store_true", help="also render an MP4 of the simulated robot")
     p.add_argument("--checkpoint", type=Path, default=None, help="a ParCo checkpoint folder instead of the embedded model")
     p.add_argument("--force", action="store_true",
@@ -580,7 +584,7 @@ def main(args: argparse.Namespace) -> int:
 
     port = None if args.stream == "none" else args.stream
     try:
-        sampling = Sampling(guidance=args.guidance)       # a bad --guidance: one line before any work
+        sampling = Sampling.from_args(args)       # a bad sampling flag: one line before any work
         run(args.text, out_dir=args.out, robot=args.robot, port=port, baud=args.baud, seed=args.seed,
             length_s=args.length, balance=not args.no_balance, render=args.render, checkpoint=args.checkpoint,
             force=args.force, clean_feet=not args.no_foot_cleanup, candidates=args.candidates,

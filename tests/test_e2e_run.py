@@ -62,10 +62,13 @@ def test_run_flags_turn_the_foot_cleanup_off():
     assert p.parse_args(["walk"]).no_foot_cleanup is False
     assert p.parse_args(["walk", "--no-foot-cleanup"]).no_foot_cleanup is True
     assert p.parse_args(["walk"]).candidates is None and p.parse_args(["walk", "--candidates", "1"]).candidates == 1
+    assert p.parse_args(["walk"]).top_k is None and p.parse_args(["walk", "--top-k", "0", "--stop", "any"]).top_k == 0
 
 
 @pytest.mark.parametrize("argv,needle", [(["--candidates", "0"], "whole number >= 1"),
-                                         (["--candidates", "3", "--no-foot-cleanup"], "--no-foot-cleanup")])
+                                         (["--candidates", "3", "--no-foot-cleanup"], "--no-foot-cleanup"),
+                                         (["--greedy"], "--candidates 1"), (["--top-k", "-1"], "--top-k"),
+                                         (["--temperature", "0"], "--temperature"), (["--guidance", "-2"], "--guidance")])
 def test_bad_candidate_options_are_one_line_errors(tmp_path, capsys, argv, needle):
     from parco.cli import main
 
