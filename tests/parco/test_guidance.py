@@ -1,5 +1,6 @@
 """Classifier-free guidance: the sampler against the full-recompute reference of ``u + s (c - u)``
-(``test_model_sampling.reference``), and who may use a scale other than 1."""
+(``test_model_sampling.reference``) and its refused scales; who may use a scale other than 1 and the embedded
+model's recommended scale: ``test_sampling_options``."""
 from __future__ import annotations
 
 import pytest
@@ -53,18 +54,3 @@ def test_bad_scales_are_refused(model, bad):
         Sampling(guidance=bad)
     with pytest.raises(ValueError, match="guidance"):
         sample(model.eval(), cond, guidance=2.0, draft="bf16")
-
-
-def test_the_embedded_model_samples_at_its_recommended_scale_and_says_so():
-    from parco.model_zoo import load_default
-
-    m = load_default()
-    scale = m.sampling().guidance
-    assert scale == m.ckpt.extra["guidance"] != 1.0 and m.ckpt.extra["cond_drop"] > 0
-    text = "a person waves with the right hand"
-    default = m.generate_full(text, seed=1, length_s=2.0)
-    same = m.generate_full(text, seed=1, length_s=2.0, sampling=Sampling(guidance=scale))
-    off = m.generate_full(text, seed=1, length_s=2.0, sampling=Sampling(guidance=1.0))
-    assert all((default.tokens[p] == same.tokens[p]).all() for p in default.tokens)
-    assert f"guidance {scale:g}" in default.motion.source and "guidance" not in off.motion.source
-    assert any((default.tokens[p] != off.tokens[p]).any() for p in default.tokens)

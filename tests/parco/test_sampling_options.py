@@ -101,17 +101,30 @@ def test_top_k_draws_only_among_the_k_most_likely_ids(model, stop):
     assert seen > 100 and not_best > 0
 
 
-def test_the_embedded_model_samples_at_its_recommended_top_k_and_says_so():
+@pytest.fixture(scope="module")
+def embedded():
     from parco.model_zoo import load_default
 
-    m = load_default()
-    k = m.sampling().top_k
-    assert k == m.ckpt.extra["top_k"] > 0
-    text = "a person waves with the right hand"
-    default = m.generate_full(text, seed=2, length_s=2.0)
-    same = m.generate_full(text, seed=2, length_s=2.0, sampling=Sampling(top_k=k))
-    every = m.generate_full(text, seed=2, length_s=2.0, sampling=Sampling(top_k=0))
-    assert all((default.tokens[p] == same.tokens[p]).all() for p in default.tokens)
-    assert f"top-k {k}" in default.motion.source and "top-k" not in every.motion.source
-    assert any(default.tokens[p].shape != every.tokens[p].shape or (default.tokens[p] != every.tokens[p]).any()
-               for p in default.tokens)
+    return load_default()
+
+
+def _differs(a, b) -> bool:
+    return any(a.tokens[p].shape != b.tokens[p].shape or (a.tokens[p] != b.tokens[p]).any() for p in a.tokens)
+
+
+@pytest.mark.parametrize("field, official, words", [("guidance", 1.0, "guidance {:g}"), ("stop", "any", "stop {}"),
+                                                    ("top_k", 0, "top-k {}")])
+def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded, field, official, words):
+    """Each recommended setting is what a call without it samples with, its motion's source names it, and the
+    official value samples differently."""
+    rec = getattr(embedded.sampling(), field)
+    assert rec == embedded.ckpt.extra[field] != official
+    assert field != "guidance" or embedded.ckpt.extra["cond_drop"] > 0
+    text, seeds = "a person walks forward, then waves with the right hand", (1, 2, 3)
+    default = [embedded.generate_full(text, seed=s) for s in seeds]
+    same = embedded.generate_full(text, seed=seeds[0], sampling=Sampling(**{field: rec}))
+    off = [embedded.generate_full(text, seed=s, sampling=Sampling(**{field: official})) for s in seeds]
+    assert not _differs(default[0], same)
+    label = words.format(rec)
+    assert label in default[0].motion.source and label.split()[0] not in off[0].motion.source
+    assert any(_differs(d, o) for d, o in zip(default, off))

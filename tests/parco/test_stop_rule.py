@@ -84,20 +84,3 @@ def test_mean_rule_rejects_unknown_values_and_draft(model):
         sample(model, cond, stop="all")
     with pytest.raises(ValueError, match="stop"):
         sample(model, cond, stop="mean", draft="int8")
-
-
-def test_the_embedded_model_samples_with_its_recommended_stop_rule_and_says_so():
-    from parco.model_zoo import Sampling, load_default
-
-    m = load_default()
-    rule = m.sampling().stop
-    assert rule == m.ckpt.extra.get("stop", "any")
-    other = {"any": "mean", "mean": "any"}[rule]
-    text = "a person walks forward, then sits down"
-    default = m.generate_full(text, seed=3)
-    same = m.generate_full(text, seed=3, sampling=Sampling(stop=rule))
-    assert all((default.tokens[p] == same.tokens[p]).all() for p in default.tokens)
-    assert ("stop mean" in default.motion.source) == (rule == "mean")
-    changed = [m.generate_full(text, seed=s, sampling=Sampling(stop=other)) for s in range(3, 6)]
-    assert any(g.tokens["Root"].shape != d.tokens["Root"].shape or (g.tokens["Root"] != d.tokens["Root"]).any()
-               for g, d in zip(changed, [default] + [m.generate_full(text, seed=s) for s in (4, 5)]))
