@@ -35,6 +35,8 @@ FPS = {"humanml3d": 20.0, "kit": 12.5}
 # none; ``parco eval`` keeps the official rule unless told (docs/results.md, "Session 3" and "Session 8")
 STOP_RULES = ("any", "mean")
 DEFAULT_STOP = "any"
+# the official sampler's values of the settings a checkpoint may recommend otherwise (``Sampling.resolve``)
+OFFICIAL_SAMPLING = {"top_k": 0, "stop": DEFAULT_STOP, "guidance": 1.0}
 
 
 class PromptError(ParcoError):
@@ -152,6 +154,12 @@ class Sampling:
         if self.stop is not None and self.stop not in STOP_RULES:
             raise PromptError(f"--stop is {self.stop!r}; expected one of {', '.join(STOP_RULES)}")
         check_guidance(self.guidance)
+        # plain Python numbers (numpy scalars are accepted and converted)
+        object.__setattr__(self, "temperature", float(self.temperature))
+        if self.top_k is not None:
+            object.__setattr__(self, "top_k", int(self.top_k))
+        if self.guidance is not None:
+            object.__setattr__(self, "guidance", float(self.guidance))
 
     @classmethod
     def from_args(cls, args) -> "Sampling":
@@ -169,18 +177,18 @@ class Sampling:
         is unusable."""
         extra = extra or {}
         where = f"{name or 'the checkpoint'}'s extra"
+        recommended = {} if official else extra
         if self.guidance is not None:
             guidance = float(self.guidance)
             if guidance != 1.0 and not float(extra.get("cond_drop", 0.0)) > 0:
                 raise PromptError(f"guidance {guidance:g} needs a model trained with null conditions (parco train t2m "
                                   f"--cond-drop); {name or 'this checkpoint'} was not (use --guidance 1)")
         else:
-            guidance = 1.0 if official else float(extra.get("guidance", 1.0))
-        stop = self.stop if self.stop is not None else \
-            DEFAULT_STOP if official else str(extra.get("stop", DEFAULT_STOP))
+            guidance = float(recommended.get("guidance", OFFICIAL_SAMPLING["guidance"]))
+        stop = self.stop if self.stop is not None else str(recommended.get("stop", OFFICIAL_SAMPLING["stop"]))
         if stop not in STOP_RULES:
             raise PromptError(f'{where}["stop"] is {stop!r}; expected one of {", ".join(STOP_RULES)}')
-        top_k = self.top_k if self.top_k is not None else 0 if official else extra.get("top_k", 0)
+        top_k = self.top_k if self.top_k is not None else recommended.get("top_k", OFFICIAL_SAMPLING["top_k"])
         if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 0:
             raise PromptError(f'{where}["top_k"] is {top_k!r}; expected an integer >= 0')
         return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance)

@@ -157,11 +157,14 @@ def sampling_of(args):
 
 def sampling_record(args, bundle=None) -> dict:
     """The sampling the generated rows use, as recorded in the results JSON (resolved when a checkpoint is given)."""
+    from parco.model_zoo import OFFICIAL_SAMPLING
+
     how = sampling_of(args)
     if bundle is not None and bundle.transformer is not None:
         return dataclasses.asdict(how.resolve(bundle.extra, str(args.checkpoint), official=True))
-    official = {"top_k": 0, "stop": "any", "guidance": 1.0}          # nothing is sampled: the flags as given
-    return {k: official[k] if v is None and k in official else v for k, v in dataclasses.asdict(how).items()}
+    # nothing is sampled: the flags as given, None read as the official values
+    return {k: OFFICIAL_SAMPLING[k] if v is None and k in OFFICIAL_SAMPLING else v
+            for k, v in dataclasses.asdict(how).items()}
 
 
 def sampling_note(bundle, sampling, name) -> str | None:

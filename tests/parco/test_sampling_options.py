@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -23,6 +24,8 @@ def test_none_fields_take_the_checkpoints_recommendation_or_the_official_values(
     assert given.resolve(SHIPPED) == given == given.resolve(SHIPPED, official=True)   # what is given wins
     assert Sampling(top_k=7).resolve(SHIPPED) == Sampling(top_k=7, stop="mean", guidance=3.0)
     assert Sampling(greedy=True).resolve(SHIPPED).greedy
+    numpy = Sampling(top_k=np.int64(3), guidance=np.float32(2.0)).resolve(SHIPPED)
+    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0) and type(numpy.top_k) is int
 
 
 def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
