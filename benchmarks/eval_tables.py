@@ -22,9 +22,10 @@ def cell(m: dict | None) -> str:
 def is_official(sampling: dict) -> bool:
     """The paper protocol's sampling: categorical, every id, temperature 1, any-part End, no guidance (older result
     files record no top-k as None and may lack guidance)."""
-    return (not sampling.get("greedy") and sampling.get("top_k") in (None, 0)
-            and sampling.get("temperature", 1.0) == 1.0 and sampling.get("stop") in (None, "any")
-            and sampling.get("guidance") in (None, 1.0))
+    from parco.model_zoo import OFFICIAL_SAMPLING
+
+    return (not sampling.get("greedy") and sampling.get("temperature", 1.0) == 1.0
+            and all(sampling.get(k) in (None, v) for k, v in OFFICIAL_SAMPLING.items()))
 
 
 def metric_table(results: list[dict]) -> str:

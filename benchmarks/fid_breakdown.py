@@ -8,7 +8,7 @@ A diagnostic beside ``parco eval`` (same evaluator, test items, crop rule and me
 draws every (caption, crop) first from its seed, so the ground truth is the same whichever ``--rows`` or sampling
 flags are given (after the first pool it is not ``parco eval``'s, which interleaves draws and sampling).
 Generated rows sample with the checkpoint's recommended guidance, stop rule and top-k (what ``parco run`` uses)
-unless ``--guidance`` / ``--stop`` / ``--top-k`` / ``--temperature`` say otherwise. FID is also given per
+unless ``--guidance`` / ``--stop`` / ``--top-k`` / ``--temperature`` / ``--greedy`` say otherwise. FID is also given per
 ground-truth length tercile and for the items of clips that show a held-out composition (``heldout.json``) apart
 from the rest. If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
@@ -32,7 +32,7 @@ from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
 from parco.eval.testset import MAX_MOTION_LEN, load_test_items
 from parco.eval.threads import torch_threads
 from parco.feature_layout import layout
-from parco.model_zoo import PromptError, Sampling
+from parco.model_zoo import PromptError, Sampling, add_sampling_arguments
 
 ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)")
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
@@ -174,11 +174,7 @@ def main(argv=None) -> int:
     ap.add_argument("--evaluator", default=None, help="corpus evaluator .safetensors (default: the shipped one)")
     ap.add_argument("--replications", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--guidance", type=float, default=None)
-    ap.add_argument("--stop", choices=("any", "mean"), default=None)
-    ap.add_argument("--temperature", type=float, default=1.0, help="categorical sampling temperature (> 0)")
-    ap.add_argument("--top-k", type=int, default=None, metavar="K",
-                    help="sample among the K most likely ids only (0 = every id; default: the checkpoint's)")
+    add_sampling_arguments(ap)          # the generated rows' sampling, parco generate's flags and defaults
     ap.add_argument("--rows", default="real,vq,gen,gen-gt",
                     help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length)")
     ap.add_argument("--threads", type=int, default=1)
@@ -189,7 +185,7 @@ def main(argv=None) -> int:
         ap.error(f"--rows is {a.rows!r}; expected a comma list of {', '.join(keys)}")
     rows = tuple(keys[r] for r in a.rows.split(","))
     try:
-        how = Sampling(top_k=a.top_k, temperature=a.temperature, stop=a.stop, guidance=a.guidance)
+        how = Sampling.from_args(a)
     except PromptError as exc:         # one line naming the flag
         ap.error(str(exc))
     with torch_threads(a.threads):

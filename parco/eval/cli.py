@@ -122,7 +122,7 @@ def _train(args, log) -> dict:
     return out
 
 
-def _sources(args, bundle):
+def _sources(args, bundle, sampling):
     from parco.eval import sources as S
 
     wanted = ["real", "vq", "model"] if args.source == "auto" else [s for s in args.source.split(",") if s]
@@ -136,8 +136,7 @@ def _sources(args, bundle):
             out.append(S.VQReconSource(bundle))
         elif name == "model":
             if bundle.transformer is not None:
-                out.append(S.ModelSource(S.CheckpointGenerator(bundle, sampling=sampling_of(args)),
-                                         name=args.model_name))
+                out.append(S.ModelSource(S.CheckpointGenerator(bundle, sampling=sampling), name=args.model_name))
             elif args.source != "auto":
                 raise ParcoError(f"{args.checkpoint}: no transformer in this checkpoint; --source model is impossible")
         else:
@@ -155,13 +154,13 @@ def sampling_of(args):
     return Sampling.from_args(args)
 
 
-def sampling_record(args, bundle=None) -> dict:
-    """The sampling the generated rows use, as recorded in the results JSON (resolved when a checkpoint is given)."""
+def sampling_record(how, bundle=None, name: str = "") -> dict:
+    """The sampling ``how`` the generated rows use, as recorded in the results JSON (resolved against the checkpoint,
+    official values for its None fields, when one with a transformer is given)."""
     from parco.model_zoo import OFFICIAL_SAMPLING
 
-    how = sampling_of(args)
     if bundle is not None and bundle.transformer is not None:
-        return dataclasses.asdict(how.resolve(bundle.extra, str(args.checkpoint), official=True))
+        return dataclasses.asdict(how.resolve(bundle.extra, name, official=True))
     # nothing is sampled: the flags as given, None read as the official values
     return {k: OFFICIAL_SAMPLING[k] if v is None and k in OFFICIAL_SAMPLING else v
             for k, v in dataclasses.asdict(how).items()}
@@ -204,7 +203,7 @@ def _main(args) -> int:
     from parco.eval import protocol as P
 
     log = _log(args)
-    sampling_of(args)  # a bad sampling flag fails before anything loads
+    how = sampling_of(args)  # a bad sampling flag fails before anything loads
     results: dict = {"schema": "EvalResults/1", "dataset": str(args.dataset), "split": args.split}
     if args.train_evaluator or args.train_classifier:
         results["training"] = _train(args, log)
@@ -218,11 +217,11 @@ def _main(args) -> int:
     wanted = {"real", "vq", "model"} if args.source == "auto" else set(args.source.split(","))
     needs_model = bool(wanted & {"vq", "model"}) or args.part_accuracy or args.left_right
     bundle = load_bundle(args.checkpoint) if needs_model else None
-    if note := sampling_note(bundle, sampling_of(args), args.checkpoint):
+    if note := sampling_note(bundle, how, args.checkpoint):
         log(note)
     results |= {"checkpoint": str(args.checkpoint), "evaluator": args.evaluator,
-                "sampling": sampling_record(args, bundle)}
-    sources = _sources(args, bundle) if args.source != "none" else []
+                "sampling": sampling_record(how, bundle, str(args.checkpoint))}
+    sources = _sources(args, bundle, how) if args.source != "none" else []
     if sources:
         evaluator = load_evaluator(args.evaluator, args)
         items = load_test_items(args.dataset, args.split, args.dataset_kind)
@@ -245,25 +244,25 @@ def _main(args) -> int:
               f"(±: 95% interval)")
         print(P.format_table(rows))
     if args.part_accuracy or args.left_right:
-        results |= _part_control(args, bundle, log)
+        results |= _part_control(args, bundle, how, log)
     if args.output:
         save_json(args.output, results)
         log(f"results -> {args.output}")
     return 0
 
 
-def _part_control(args, bundle, log) -> dict:
+def _part_control(args, bundle, sampling, log) -> dict:
     from parco.eval import part_control as PC
     from parco.eval.part_classifier import PartClassifier
     from parco.eval.sources import CheckpointGenerator, RerankedGenerator, VQReconSource
 
     clf = PartClassifier.load(args.classifier)
-    gen = CheckpointGenerator(bundle, sampling=sampling_of(args))
+    gen = CheckpointGenerator(bundle, sampling=sampling)
+    out: dict = {"part_control_sampling": dataclasses.asdict(gen.sampling) | {"rerank": args.rerank}}
     if args.rerank > 1:  # the product pipeline's pick, reported apart from the model's own numbers
         gen = RerankedGenerator(gen, args.rerank)
     vq = VQReconSource(bundle).reconstruct
     test = PC.load_labelled_clips(args.dataset, args.split, args.dataset_kind)
-    out: dict = {"part_control_sampling": sampling_record(args, bundle) | {"rerank": args.rerank}}
     if args.part_accuracy:
         held = [c for c in test if c.heldout] or test
         # vq_heldout: the same prompts' real motions through the VQ-VAE (the ceiling of any model on it)
