@@ -10,8 +10,8 @@ Seeds and prompts are the same in every row, so rows compare side by side (model
 uses this, not the val loss: docs/results.md, "Session 7").
 
     python benchmarks/part_control.py --dataset /tmp/emb/corpus [--checkpoint A B ...] \\
-        [--guidance 2.5,4] [--stop any,mean] [--top-k 0,10] [--seeds 0,1,2] [--prompts 400] [--left-right 100] \\
-        [-o rows.json]
+        [--guidance 2.5,4] [--stop any,mean] [--top-k 0,10] [--side-contrast 0,1] [--seeds 0,1,2] [--prompts 400] \\
+        [--left-right 100] [-o rows.json]
 """
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ def by_phase(rows: list[dict]) -> dict[int, dict]:
 
 
 def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], dataset: str, n_prompts: int,
-            n_lr: int, classifier: str, log, top_ks: tuple[int, ...] = (0,)) -> list[dict]:
+            n_lr: int, classifier: str, log, top_ks: tuple[int, ...] = (0,),
+            contrasts: tuple[float, ...] = (0.0,)) -> list[dict]:
     import torch
 
     from parco.eval import part_control as PC
@@ -61,10 +62,12 @@ def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], 
     held = [c for c in test if c.heldout] or test
     pool = PC.left_right_pool(dataset, test)
     encoder, rows = None, []
-    for g, stop, k in [(g, stop, k) for g in scales for stop in stops for k in top_ks]:
-        row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "seeds": seeds, "part_accuracy": [],
-               "left_right": [], "left_right_swapped": [], "left_right_side": [], "per_part": [], "per_prompt": []}
-        gen = CheckpointGenerator(bundle, encoder=encoder, sampling=Sampling(guidance=g, stop=stop, top_k=k))
+    for g, stop, k, m in [(g, stop, k, m) for g in scales for stop in stops for k in top_ks for m in contrasts]:
+        row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "contrast": m, "seeds": seeds,
+               "part_accuracy": [], "left_right": [], "left_right_swapped": [], "left_right_side": [], "per_part": [],
+               "per_prompt": []}
+        gen = CheckpointGenerator(bundle, encoder=encoder,
+                                  sampling=Sampling(guidance=g, stop=stop, top_k=k, contrast=m))
         encoder = gen.encoder
         for seed in seeds:
             t0 = time.time()
@@ -77,7 +80,8 @@ def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], 
                 row["left_right"].append(lr["success"])
                 row["left_right_swapped"].append(lr["success_swapped_only"])
                 row["left_right_side"].append(lr["success_side_only"])
-            log(f"{ckpt} guidance {g} stop {stop} top-k {k} seed {seed}: part accuracy {pa['part_accuracy']:.3f}"
+            log(f"{ckpt} guidance {g} stop {stop} top-k {k} side contrast {m:g} seed {seed}: "
+                f"part accuracy {pa['part_accuracy']:.3f}"
                 + (f", left-right {row['left_right'][-1]:.2f}" if n_lr else "") + f" ({time.time() - t0:.0f} s)")
         row["phases"] = by_phase(row.pop("per_prompt"))
         row["per_part"] = {p: float(np.mean([d[p] for d in row["per_part"]])) for p in row["per_part"][0]}
@@ -89,13 +93,15 @@ def table(rows: list[dict]) -> str:
     def cell(xs, fmt):
         return (" / ".join(fmt.format(x) for x in xs) + " = " + fmt.format(np.mean(xs))) if xs else "-"
 
-    lines = ["| checkpoint | guidance | stop | top-k | held-out part accuracy (per seed = mean) | left-right strict "
+    lines = ["| checkpoint | guidance | stop | top-k | side contrast | held-out part accuracy (per seed = mean) "
+             "| left-right strict "
              "| swapped only | side only | Root / R_Leg / L_Leg / Backbone / R_Arm / L_Arm | 1- / 2- / 3-phase prompts (extra actions) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pp = " / ".join(f"{v:.2f}" for v in r["per_part"].values())
         ph = " / ".join(f"{d['part_accuracy']:.3f} ({d['extra_per_prompt']:.2f})" for d in r["phases"].values())
         lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {r['stop']} | {r.get('top_k') or '-'} | "
+                     f"{r.get('contrast') or '-'} | "
                      f"{cell(r['part_accuracy'], '{:.3f}')} | "
                      f"{cell(r['left_right'], '{:.2f}')} | {cell(r['left_right_swapped'], '{:.2f}')} | "
                      f"{cell(r['left_right_side'], '{:.2f}')} | {pp} | {ph} |")
@@ -114,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated stop rules, any (official, default) and/or mean")
     ap.add_argument("--top-k", type=_ints, default=[0],
                     help="comma-separated top-k values, 0 = sample from every code (default 0)")
+    ap.add_argument("--side-contrast", type=_floats, default=[0.0],
+                    help="comma-separated side-contrast scales, 0 = off (default 0)")
     ap.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
     ap.add_argument("--prompts", type=int, default=400, help="held-out prompts per seed (default 400)")
     ap.add_argument("--left-right", type=int, default=100, help="left-right pairs per seed (0 = skip; default 100)")
@@ -126,6 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     if any(k < 0 for k in args.top_k):
         print(f"part_control: --top-k {args.top_k}: expected integers >= 0 (0 = no top-k)", file=sys.stderr)
         return 2
+    if not all(np.isfinite(m) and m >= 0 for m in args.side_contrast):
+        print(f"part_control: --side-contrast {args.side_contrast}: expected finite scales >= 0 (0 = off)",
+              file=sys.stderr)
+        return 2
     if not (Path(args.dataset) / "test.txt").is_file():
         print(f"part_control: --dataset {args.dataset} has no test.txt; expected a corpus folder "
               "(parco corpus build DIR)", file=sys.stderr)
@@ -133,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     rows = [r for ck in args.checkpoint
             for r in measure(ck, args.guidance, args.stop, args.seeds, args.dataset, args.prompts, args.left_right,
-                             args.classifier, log, tuple(args.top_k))]
+                             args.classifier, log, tuple(args.top_k), tuple(args.side_contrast))]
     print(table(rows))
     if args.output:
         args.output.write_text(json.dumps(rows, indent=1))

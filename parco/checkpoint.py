@@ -183,6 +183,12 @@ def _check_text_spec(ckpt: Checkpoint, where: Path) -> None:
                                    f"takes {ckpt.cond_dim}; fix the spec or the transformer_config")
 
 
+def read_extra(directory: str | Path) -> dict:
+    """The ``extra`` record of the checkpoint in ``directory`` (its config.json only: no weights are read), e.g. the
+    recommended sampling that ``parco run`` checks its flags against before any work."""
+    return _read_meta(Path(directory) / "config.json").get("extra") or {}
+
+
 def load_checkpoint(directory: str | Path, *, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Rebuild the models stored in ``directory``; they come back in eval mode."""
     directory = Path(directory)
@@ -210,4 +216,4 @@ def load_checkpoint(directory: str | Path, *, map_location: str | torch.device =
     return ckpt
 
 
-__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "migrate_transformer_v1", "SCHEMA", "SCHEMA_V1"]
+__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_extra", "migrate_transformer_v1", "SCHEMA", "SCHEMA_V1"]

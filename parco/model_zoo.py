@@ -36,7 +36,7 @@ FPS = {"humanml3d": 20.0, "kit": 12.5}
 STOP_RULES = ("any", "mean")
 DEFAULT_STOP = "any"
 # the official sampler's values of the settings a checkpoint may recommend otherwise (``Sampling.resolve``)
-OFFICIAL_SAMPLING = {"top_k": 0, "stop": DEFAULT_STOP, "guidance": 1.0}
+OFFICIAL_SAMPLING = {"top_k": 0, "stop": DEFAULT_STOP, "guidance": 1.0, "contrast": 0.0}
 
 
 class PromptError(ParcoError):
@@ -98,8 +98,8 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
 
 def add_sampling_arguments(parser, official: bool = False) -> None:
     """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group); read them with
-    ``Sampling.from_args``. ``--top-k``, ``--stop`` and ``--guidance`` default to None: the checkpoint's
-    recommendation, or with ``official`` the official sampler's value (``Sampling.resolve``)."""
+    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance`` and ``--side-contrast`` default to None: the
+    checkpoint's recommendation, or with ``official`` the official sampler's value (``Sampling.resolve``)."""
     said = (lambda off, rec: f"Default: {off} (official)") if official else \
         (lambda off, rec: f"Default: the checkpoint's recommended {rec} ({off} when it names none)")
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
@@ -114,14 +114,17 @@ def add_sampling_arguments(parser, official: bool = False) -> None:
     parser.add_argument("--guidance", type=float, default=None, metavar="S",
                         help="classifier-free guidance scale (1 = off, the official sampler; needs a model trained "
                              "with --cond-drop). " + said("1", "scale"))
+    parser.add_argument("--side-contrast", type=float, default=None, metavar="M", dest="contrast",
+                        help="push each sample away from the left-right mirror image of its prompt by M (0 = off; "
+                             "not in the paper; a prompt that names no side is unchanged). " + said("0", "scale"))
 
 
-def check_guidance(guidance: float | None) -> None:
-    """One-line ``PromptError`` unless ``guidance`` is None or a finite scale >= 0."""
+def check_guidance(guidance: float | None, flag: str = "--guidance", off: str = "1 = off") -> None:
+    """One-line ``PromptError`` unless ``guidance`` (the value of ``flag``) is None or a finite scale >= 0."""
     from parco.sampling import guidance_ok  # the sampler owns the rule (torch is loaded to sample anyway)
 
     if guidance is not None and not guidance_ok(guidance):
-        raise PromptError(f"--guidance must be a finite scale >= 0 (1 = off), got {guidance}")
+        raise PromptError(f"{flag} must be a finite scale >= 0 ({off}), got {guidance}")
 
 
 @dataclass(frozen=True)
@@ -132,7 +135,9 @@ class Sampling:
     ``top_k``, ``stop`` and ``guidance`` left None are filled by ``resolve``: with the checkpoint's recommendation
     (``extra["top_k" | "stop" | "guidance"]``, recorded when a model is shipped: docs/training.md), or with
     ``official=True`` with the official sampler's values (every id, stop rule "any", guidance 1), which
-    ``parco eval`` uses unless told. ``top_k`` 0 = sample from every id. Values are checked on construction
+    ``parco eval`` uses unless told. ``top_k`` 0 = sample from every id. ``contrast`` (side contrast, 0 = off):
+    the sampler's ``contrast`` scale with the condition of the prompt's left-right mirror image
+    (``parco.text.swap_left_right``) as the negative (``conditions``). Values are checked on construction
     (one-line ``PromptError``)."""
 
     greedy: bool = False
@@ -140,6 +145,7 @@ class Sampling:
     temperature: float = 1.0
     stop: str | None = None
     guidance: float | None = None
+    contrast: float | None = None
 
     def __post_init__(self):
         if self.top_k is not None and (isinstance(self.top_k, bool) or not isinstance(self.top_k, (int, np.integer))
@@ -154,22 +160,24 @@ class Sampling:
         if self.stop is not None and self.stop not in STOP_RULES:
             raise PromptError(f"--stop is {self.stop!r}; expected one of {', '.join(STOP_RULES)}")
         check_guidance(self.guidance)
+        check_guidance(self.contrast, "--side-contrast", "0 = off")
         # plain Python numbers (numpy scalars are accepted and converted)
         object.__setattr__(self, "temperature", float(self.temperature))
         if self.top_k is not None:
             object.__setattr__(self, "top_k", int(self.top_k))
-        if self.guidance is not None:
-            object.__setattr__(self, "guidance", float(self.guidance))
+        for key in ("guidance", "contrast"):
+            if getattr(self, key) is not None:
+                object.__setattr__(self, key, float(getattr(self, key)))
 
     @classmethod
     def from_args(cls, args) -> "Sampling":
         """The flags of ``add_sampling_arguments`` (checked)."""
         return cls(greedy=bool(args.greedy), top_k=args.top_k, temperature=float(args.temperature), stop=args.stop,
-                   guidance=args.guidance)
+                   guidance=args.guidance, contrast=getattr(args, "contrast", None))
 
     @property
     def resolved(self) -> bool:
-        return None not in (self.top_k, self.stop, self.guidance)
+        return None not in (self.top_k, self.stop, self.guidance, self.contrast)
 
     def resolve(self, extra: dict | None, name: str = "", official: bool = False) -> "Sampling":
         """Every None filled (see the class doc). ``PromptError`` when guidance other than 1 is asked of a model
@@ -191,14 +199,41 @@ class Sampling:
         top_k = self.top_k if self.top_k is not None else recommended.get("top_k", OFFICIAL_SAMPLING["top_k"])
         if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 0:
             raise PromptError(f'{where}["top_k"] is {top_k!r}; expected an integer >= 0')
-        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance)
+        contrast = self.contrast if self.contrast is not None else \
+            recommended.get("contrast", OFFICIAL_SAMPLING["contrast"])
+        if isinstance(contrast, bool) or not isinstance(contrast, (int, float)) or not np.isfinite(contrast) \
+                or contrast < 0:
+            raise PromptError(f'{where}["contrast"] is {contrast!r}; expected a finite number >= 0')
+        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast))
 
     def options(self) -> dict:
-        """``parco.sampling.sample`` keywords (a resolved value only)."""
+        """``parco.sampling.sample`` keywords (a resolved value only) but the conditions: those come from
+        ``conditions``, which gives the negative one that a contrast other than 0 needs."""
         if not self.resolved:
             raise ValueError(f"{self} is not resolved (Sampling.resolve)")
         return {"greedy": self.greedy, "top_k": self.top_k or None, "temperature": self.temperature,
-                "stop": self.stop, "guidance": self.guidance}
+                "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast}
+
+    def conditions(self, encoder, texts, repeat: int = 1) -> dict:
+        """``{"cond": (B, dim), "negative": (B, dim) or None}`` float32 for ``parco.sampling.sample``: the encoded
+        ``texts``, each row ``repeat`` times, and with a contrast other than 0 the encoded left-right mirror images
+        (only those that differ from their prompt are encoded again)."""
+        import torch
+
+        from parco.text import swap_left_right
+
+        texts = list(texts)
+        cond = torch.as_tensor(encoder.encode(texts), dtype=torch.float32)
+        negative = None
+        if self.contrast:
+            mirrored = [swap_left_right(t) for t in texts]
+            changed = [i for i, (a, b) in enumerate(zip(texts, mirrored)) if a != b]
+            negative = cond.clone()
+            if changed:
+                negative[changed] = torch.as_tensor(encoder.encode([mirrored[i] for i in changed]),
+                                                    dtype=torch.float32)
+            negative = negative.repeat_interleave(repeat, 0)
+        return {"cond": cond.repeat_interleave(repeat, 0), "negative": negative}
 
     def label(self) -> str:
         """What differs from the official sampler, e.g. "guidance 3, stop mean, top-k 10" ("" when nothing; top-k and
@@ -207,6 +242,7 @@ class Sampling:
         parts = [f"guidance {self.guidance:g}" if self.guidance not in (None, 1.0) else "",
                  f"stop {self.stop}" if self.stop not in (None, DEFAULT_STOP) else "",
                  f"top-k {self.top_k}" if self.top_k and draws else "",
+                 f"side contrast {self.contrast:g}" if self.contrast else "",
                  f"temperature {self.temperature:g}" if self.temperature != 1.0 and draws else ""]
         return ", ".join(p for p in parts if p)
 
@@ -254,10 +290,15 @@ class TextToMotion:
         return self._encoder
 
     def condition(self, text: str):
-        cond = self.encoder.encode([text]).float()
-        if cond.shape[1] != self.cond_dim:
-            raise ParcoError(f"text encoder gives {cond.shape[1]} values, the transformer expects {self.cond_dim}")
-        return cond
+        return self.conditions(text, Sampling(contrast=0.0))["cond"]
+
+    def conditions(self, text: str, how: Sampling, repeat: int = 1) -> dict:
+        """``Sampling.conditions`` of one prompt with this checkpoint's encoder, its size checked."""
+        out = how.conditions(self.encoder, [text], repeat)
+        if out["cond"].shape[1] != self.cond_dim:
+            raise ParcoError(f"text encoder gives {out['cond'].shape[1]} values, the transformer expects "
+                             f"{self.cond_dim}")
+        return out
 
     def sampling(self, sampling: Sampling | None = None) -> Sampling:
         """What a call with ``sampling`` samples with: its None fields filled with this checkpoint's recommended
@@ -273,7 +314,7 @@ class TextToMotion:
                       sampling: Sampling | None = None) -> Generation:
         """One sample of ``text`` (or of the condition vector ``cond``, the text then only labels it) with
         tokens, seed and a timing split. ``sampling``: how (None fields, or None: the checkpoint's recommendation;
-        ``TextToMotion.sampling``)."""
+        ``TextToMotion.sampling``); a precomputed ``cond`` samples without side contrast (it needs the prompt)."""
         import torch
 
         text, warning = clean_prompt(text) if cond is None else (str(text or ""), None)
@@ -283,14 +324,15 @@ class TextToMotion:
         timings = {}
         t0 = time.perf_counter()
         if cond is None:
-            cond = self.condition(text)
+            conds = self.conditions(text, how)
         else:
             cond = torch.as_tensor(np.asarray(cond, np.float32)).reshape(1, -1)
             if cond.shape[1] != self.cond_dim:
                 raise PromptError(f"text feature has {cond.shape[1]} values; this checkpoint expects {self.cond_dim}")
+            how, conds = dataclasses.replace(how, contrast=0.0), {"cond": cond, "negative": None}
         timings["encode_text_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        res, seed = self._sample(cond, n_tok, how, seed)
+        res, seed = self._sample(conds, n_tok, how, seed)
         timings["sample_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = res.decode_ids(0)
@@ -312,7 +354,7 @@ class TextToMotion:
         if warning:
             warnings.warn(warning, stacklevel=2)
         n_tok, how = self._length_and_sampling(length_s, sampling)
-        res, seed = self._sample(self.condition(text).repeat(n, 1), n_tok, how, seed)
+        res, seed = self._sample(self.conditions(text, how, repeat=n), n_tok, how, seed)
         out = []
         for b in range(n):
             m = self._decode(res.decode_ids(b), text, seed, how)
@@ -324,9 +366,9 @@ class TextToMotion:
         return length_tokens(length_s, self.fps, self.vq.cfg.rate, self.transformer.cfg.max_tokens), \
             self.sampling(sampling)
 
-    def _sample(self, cond, n_tok: int | None, how: Sampling, seed: int | None):
-        """``parco.sampling.sample`` of ``cond`` at the requested length; categorical draws from ``seed`` (a fresh
-        one when None, returned). Returns (result, seed or None when greedy)."""
+    def _sample(self, conds: dict, n_tok: int | None, how: Sampling, seed: int | None):
+        """``parco.sampling.sample`` of ``conds`` (``Sampling.conditions``) at the requested length; categorical draws
+        from ``seed`` (a fresh one when None, returned). Returns (result, seed or None when greedy)."""
         import torch
 
         from parco.sampling import sample
@@ -336,7 +378,7 @@ class TextToMotion:
             seed = int(seed) if seed is not None else fresh_seed()
             gen = torch.Generator().manual_seed(seed)
         with torch.no_grad():
-            res = sample(self.transformer, cond, generator=gen,
+            res = sample(self.transformer, **conds, generator=gen,
                          max_tokens=n_tok if n_tok is not None else self.transformer.cfg.max_tokens,
                          min_tokens=n_tok or 0, **how.options())
         return res, (None if how.greedy else seed)

@@ -319,7 +319,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         raise BridgeError(f"--candidates is {candidates!r}; expected a whole number >= 1 (1 = a single sample)")
     if candidates > 1 and not clean_feet:
         raise BridgeError("--candidates ranks cleaned motions; drop --no-foot-cleanup or use --candidates 1")
-    from parco.model_zoo import Sampling, check_length, clean_prompt
+    from parco.model_zoo import DEFAULT_DIR, Sampling, check_length, clean_prompt
 
     if sampling is not None and not isinstance(sampling, Sampling):
         raise BridgeError(f"sampling is {sampling!r}; expected a parco.model_zoo.Sampling or None")
@@ -328,6 +328,13 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
                           "add --candidates 1 or drop --greedy")
     clean_prompt(text)            # bad input fails here, before the run directory exists
     check_length(length_s)
+    where = Path(checkpoint or DEFAULT_DIR)
+    if sampling is not None and (where / "config.json").is_file():
+        # e.g. guidance on a model trained without null conditions, from config.json only (a missing checkpoint
+        # fails in the generate stage)
+        from parco.checkpoint import read_extra
+
+        sampling.resolve(read_extra(where), str(checkpoint or "default"))
     out = Path(out_dir) if out_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(text)}"
     made = [d for d in (out, *out.parents) if not d.exists()]     # the directories this call makes, deepest first
     out.mkdir(parents=True, exist_ok=True)

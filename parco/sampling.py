@@ -714,7 +714,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
            temperature: float = 1.0, generator: torch.Generator | None = None, max_tokens: int = 50,
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
            draft: str | None = None, draft_tokens: int = 16, stop: str = "any",
-           backend: str | None = None, guidance: float = 1.0) -> SampleResult:
+           backend: str | None = None, guidance: float = 1.0, negative: torch.Tensor | None = None,
+           contrast: float = 0.0) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -732,10 +733,19 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     on the null condition (all zeros) and decides from ``u + s * (c - u)`` (``c``, ``u``: its conditioned and
     null logits; returned logits are these). Only meaningful for a model trained with null conditions
     (``parco train t2m --cond-drop``); costs twice the rows. Not with ``draft``.
+    ``negative`` (B, cond_dim) with ``contrast`` ``m`` > 0 (not in the paper; 0 = off): every sample also runs on
+    its negative condition and decides from ``u + s * (c - u) + m * (c - n)`` (``n``: its negative logits), i.e. it
+    is pushed away from what the negative condition asks for; a row whose negative equals its condition is
+    unchanged. ``parco.model_zoo`` passes the left-right mirrored prompt ("side contrast"). One more set of rows.
     """
     cfg = model.cfg
     if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
         raise ValueError(f"guidance must be a finite scale >= 0 (1 = off; not with draft), got {guidance!r}")
+    if not guidance_ok(contrast) or (contrast != 0.0 and (draft is not None or negative is None)):
+        raise ValueError(f"contrast must be a finite scale >= 0 (0 = off; with a negative condition, not with draft), "
+                         f"got {contrast!r}")
+    if negative is not None and tuple(negative.shape) != tuple(cond.shape):
+        raise ValueError(f"negative must have the shape of cond {tuple(cond.shape)}, got {tuple(negative.shape)}")
     if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
         raise ValueError(f"stop must be 'any' or 'mean' (and 'any' with draft), got {stop!r}")
     if cond.ndim != 2 or cond.shape[1] != cfg.cond_dim:
@@ -752,26 +762,29 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
                                       return_logits, greedy, backend)
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision, stop, backend, guidance)
+                       return_logits, precision, stop, backend, guidance, negative if contrast else None, contrast)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None, guidance=1.0):
+            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
     guided = guidance != 1.0
-    if guided:  # rows [cond; null]: the null half follows the tokens of its sample
-        cond = torch.cat([cond, torch.zeros_like(cond)])
+    # rows [cond; null (guided); negative (contrast)]: the extra copies follow the tokens of their sample
+    extra = ([torch.zeros_like(cond)] if guided else []) + ([negative] if negative is not None else [])
+    cond = torch.cat([cond, *extra])
+    copies = 1 + guided + (negative is not None)
 
     def step(tok, pos):
-        z = plan.step(tok if tok is None or not guided else torch.cat([tok, tok]), cond if tok is None else None,
+        z = plan.step(tok if tok is None or copies == 1 else tok.repeat(copies, 1, 1), cond if tok is None else None,
                       cache, pos, drop)[:, :, 0]
-        if not guided:
+        if copies == 1:
             return z
-        c, u = z.chunk(2)
-        return u + guidance * (c - u)
+        c, *rest = z.chunk(copies)
+        out = rest[0] + guidance * (c - rest[0]) if guided else c
+        return out + contrast * (c - rest[-1]) if negative is not None else out
 
     cache = plan.new_cache(cond.shape[0])
     logits = step(None, 0)                                                # (B_active, P, K+1)
@@ -796,7 +809,7 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             break
         if bool(ended.any()):  # drop finished samples from the batch and the cache
             active, tok = active[live], tok[live]
-            plan.keep(cache, torch.cat([live, live]) if guided else live)
+            plan.keep(cache, live.repeat(copies))
         logits = step(tok[:, :, None], k + 1)
     l_max = int(lengths.max()) if B else 0
     out = out[:, :, :l_max]

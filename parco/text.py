@@ -106,6 +106,15 @@ _CLAUSE = re.compile(r",|;|\.|\bwhile\b|\band then\b|\bthen\b|\band\b|\bafter th
 _SIDE_WORD = re.compile(r"\b(right|left)\b", re.IGNORECASE)
 
 
+def swap_left_right(text: str) -> str:
+    """The prompt with the words left and right exchanged (case kept): its left-right mirror image."""
+    def repl(m):
+        w = m.group(0)
+        out = {"left": "right", "right": "left"}[w.lower()]
+        return out.capitalize() if w[0].isupper() else out
+    return _SIDE_WORD.sub(repl, text)
+
+
 def side_clauses(text: str, bilateral: bool = False) -> list[tuple[str, np.ndarray]]:
     """Clauses of ``text`` that name a side: (clause without its side words, (6,) slot mask).
 

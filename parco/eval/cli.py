@@ -185,6 +185,9 @@ def sampling_note(bundle, sampling, name) -> str | None:
     if sampling.top_k is None and rec.top_k:
         official.append("every id (no top-k)")
         recommended.append(f"--top-k {rec.top_k}")
+    if sampling.contrast is None and rec.contrast:
+        official.append("no side contrast")
+        recommended.append(f"--side-contrast {rec.contrast:g}")
     if not official:
         return None
     return (f"note: sampling with {' and '.join(official)} (the official protocol); {name} recommends "

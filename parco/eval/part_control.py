@@ -31,8 +31,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from parco.eval.part_labels import (LATERAL_PARTS, PART_VALUES, PartLabels, labels_path, load_labels, mirror_labels,
-                                    slice_labels, swap_left_right)
+                                    slice_labels)
 from parco.eval.testset import load_test_items
+from parco.text import swap_left_right
 
 Generate = Callable[[Sequence[str], np.random.Generator], list]  # texts -> raw (T, D) features
 

@@ -96,15 +96,6 @@ def mirror_labels(labels: PartLabels) -> dict[str, tuple[Interval, ...]]:
             for part, ivs in labels.items()}
 
 
-def swap_left_right(text: str) -> str:
-    """The prompt with the words left and right exchanged (case kept)."""
-    def repl(m):
-        w = m.group(0)
-        out = {"left": "right", "right": "left"}[w.lower()]
-        return out.capitalize() if w[0].isupper() else out
-    return re.sub(r"\b(left|right)\b", repl, text, flags=re.IGNORECASE)
-
-
 def action_sets(labels: PartLabels, min_duration_s: float = 0.0) -> dict[str, frozenset[str]]:
     """Per part, the set of actions labelled for at least ``min_duration_s`` in total."""
     out = {}

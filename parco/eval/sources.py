@@ -110,10 +110,10 @@ class CheckpointGenerator(_BundleMixin):
         (rows in text order), categorical draws seeded from ``rng``; ``tokens``: a fixed length in tokens."""
         from parco.sampling import sample
 
-        cond = torch.as_tensor(self.encoder.encode(list(texts)), dtype=torch.float32).repeat_interleave(repeat, 0)
+        conds = self.sampling.conditions(self.encoder, texts, repeat)
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         fixed = {} if tokens is None else {"min_tokens": int(tokens), "max_tokens": int(tokens)}
-        return sample(self.trans, cond, generator=gen, **self.sampling.options(), **fixed)
+        return sample(self.trans, **conds, generator=gen, **self.sampling.options(), **fixed)
 
 
 class RerankedGenerator:

@@ -232,5 +232,9 @@ def test_eval_notes_when_it_samples_below_the_checkpoints_recommended_guidance(w
     guided.extra |= {"top_k": 10}
     assert "recommends --guidance 2.5 --stop mean --top-k 10," in sampling_note(guided, Sampling(), "ck")
     assert sampling_note(guided, Sampling(guidance=2.5, stop="any", top_k=0), "ck") is None
+    guided.extra |= {"contrast": 0.5}
+    assert "sampling with no side contrast (" in sampling_note(guided, Sampling(guidance=2.5, stop="any", top_k=0), "ck")
+    assert "recommends --top-k 10 --side-contrast 0.5," in sampling_note(guided, Sampling(guidance=2.5, stop="any"),
+                                                                         "ck")
     guided.transformer = None   # a VQ-only checkpoint samples nothing
     assert sampling_note(guided, Sampling(), "ck") is None

@@ -6,8 +6,9 @@ import pytest
 
 from parco.eval.part_classifier import PartClassifier, train_part_classifier
 from parco.eval.part_control import left_right_exchange, load_labelled_clips, part_accuracy
-from parco.eval.part_labels import Interval, mirror_labels, swap_left_right
+from parco.eval.part_labels import Interval, mirror_labels
 from parco.eval.synthetic import ACTIONS, synth_clip, write_synthetic_dataset
+from parco.text import swap_left_right
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -54,3 +54,41 @@ def test_bad_scales_are_refused(model, bad):
         Sampling(guidance=bad)
     with pytest.raises(ValueError, match="guidance"):
         sample(model.eval(), cond, guidance=2.0, draft="bf16")
+
+
+@pytest.mark.parametrize("guidance", [1.0, 2.5])
+def test_side_contrast_equals_the_reference_per_sample(model, guidance):
+    """``u + s (c - u) + m (c - n)`` with a negative condition per sample, against the full recompute."""
+    g = torch.Generator().manual_seed(12)
+    cond, negative = torch.randn(4, COND, generator=g), torch.randn(4, COND, generator=g)
+    res = sample(model, cond, guidance=guidance, negative=negative, contrast=0.7, return_logits=True, backend="torch")
+    ref = reference(model, cond, guidance=guidance, negative=negative, contrast=0.7)
+    plain = sample(model, cond, guidance=guidance, backend="torch")
+    assert not torch.equal(plain.tokens, res.tokens) or not torch.equal(plain.lengths, res.lengths)
+    for b, (tokens, logits) in enumerate(ref):
+        n = int(res.lengths[b])
+        assert n == tokens.shape[1] and torch.equal(res.tokens[b, :, :n], tokens)
+        torch.testing.assert_close(res.logits[b, :, :logits.shape[1]], logits, atol=8e-5, rtol=1e-4)
+
+
+def test_contrast_zero_or_a_negative_equal_to_the_condition_changes_nothing(model):
+    cond = torch.randn(3, COND, generator=torch.Generator().manual_seed(13))
+    plain = sample(model, cond, guidance=2.0, return_logits=True)
+    off = sample(model, cond, guidance=2.0, negative=torch.randn(3, COND), contrast=0.0, return_logits=True)
+    assert torch.equal(plain.tokens, off.tokens) and torch.equal(plain.logits, off.logits)
+    same = sample(model, cond, guidance=2.0, negative=cond.clone(), contrast=1.5, return_logits=True)
+    assert torch.equal(plain.tokens, same.tokens)
+    torch.testing.assert_close(same.logits, plain.logits, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [-0.5, float("nan"), float("inf")])
+def test_bad_contrast_scales_are_refused(model, bad):
+    cond = torch.zeros(1, COND)
+    with pytest.raises(ValueError, match="contrast"):
+        sample(model, cond, negative=cond, contrast=bad)
+    with pytest.raises(PromptError, match="--side-contrast"):
+        Sampling(contrast=bad)
+    with pytest.raises(ValueError, match="negative condition"):
+        sample(model, cond, contrast=1.0)                        # a contrast needs its negative
+    with pytest.raises(ValueError, match="shape of cond"):
+        sample(model, cond, negative=torch.zeros(2, COND), contrast=1.0)

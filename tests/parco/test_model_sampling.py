@@ -38,9 +38,10 @@ def model():
 
 
 @torch.no_grad()
-def reference(model, cond, max_tokens=50, mask_end=False, guidance=1.0):
+def reference(model, cond, max_tokens=50, mask_end=False, guidance=1.0, negative=None, contrast=0.0):
     """Full prefix through the model at every step, one sample at a time, official stop rule; with
-    ``guidance`` s != 1 a second pass on the null condition (zeros) and the logits ``u + s (c - u)``.
+    ``guidance`` s != 1 a second pass on the null condition (zeros) and the logits ``u + s (c - u)``; with
+    ``contrast`` m != 0 a pass on ``negative`` and ``+ m (c - n)``.
     Returns per-sample (tokens (P, L), per-step last-position logits (P, steps, K+1))."""
     out = []
     end = model.cfg.end_id
@@ -48,10 +49,12 @@ def reference(model, cond, max_tokens=50, mask_end=False, guidance=1.0):
         seq = torch.zeros(1, model.cfg.n_parts, 0, dtype=torch.long)
         steps = []
         for _ in range(max_tokens):
-            logits = model(seq, cond[b:b + 1])[0, :, -1]
+            c = logits = model(seq, cond[b:b + 1])[0, :, -1]
             if guidance != 1.0:
                 null = model(seq, torch.zeros_like(cond[b:b + 1]))[0, :, -1]
-                logits = null + guidance * (logits - null)
+                logits = null + guidance * (c - null)
+            if contrast:
+                logits = logits + contrast * (c - model(seq, negative[b:b + 1])[0, :, -1])
             steps.append(logits)
             if mask_end:
                 logits = logits.clone()

@@ -13,19 +13,21 @@ from parco.model_zoo import PromptError, Sampling, add_sampling_arguments
 from parco.sampling import sample
 from test_model_sampling import COND, model  # noqa: F401  (the sharp-logit tiny model fixture)
 
-SHIPPED = {"guidance": 3.0, "stop": "mean", "top_k": 5, "cond_drop": 0.1}   # the shape of a shipped record
+# the shape of a shipped record
+SHIPPED = {"guidance": 3.0, "stop": "mean", "top_k": 5, "contrast": 0.5, "cond_drop": 0.1}
 
 
 def test_none_fields_take_the_checkpoints_recommendation_or_the_official_values():
-    assert Sampling().resolve(SHIPPED) == Sampling(top_k=5, stop="mean", guidance=3.0)
-    assert Sampling().resolve(SHIPPED, official=True) == Sampling(top_k=0, stop="any", guidance=1.0)
-    assert Sampling().resolve({}) == Sampling(top_k=0, stop="any", guidance=1.0)   # a checkpoint naming none
-    given = Sampling(top_k=0, stop="any", guidance=2.0, temperature=0.9)
+    assert Sampling().resolve(SHIPPED) == Sampling(top_k=5, stop="mean", guidance=3.0, contrast=0.5)
+    assert Sampling().resolve(SHIPPED, official=True) == Sampling(top_k=0, stop="any", guidance=1.0, contrast=0.0)
+    assert Sampling().resolve({}) == Sampling(top_k=0, stop="any", guidance=1.0, contrast=0.0)   # naming none
+    given = Sampling(top_k=0, stop="any", guidance=2.0, temperature=0.9, contrast=0.0)
     assert given.resolve(SHIPPED) == given == given.resolve(SHIPPED, official=True)   # what is given wins
-    assert Sampling(top_k=7).resolve(SHIPPED) == Sampling(top_k=7, stop="mean", guidance=3.0)
+    assert Sampling(top_k=7).resolve(SHIPPED) == Sampling(top_k=7, stop="mean", guidance=3.0, contrast=0.5)
     assert Sampling(greedy=True).resolve(SHIPPED).greedy
-    numpy = Sampling(top_k=np.int64(3), guidance=np.float32(2.0)).resolve(SHIPPED)
-    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0) and type(numpy.top_k) is int
+    numpy = Sampling(top_k=np.int64(3), guidance=np.float32(2.0), contrast=np.float64(1)).resolve(SHIPPED)
+    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0, contrast=1.0) and type(numpy.top_k) is int
+    assert type(numpy.contrast) is float
 
 
 def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
@@ -41,6 +43,7 @@ def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
     ({"temperature": 0.0}, "--temperature"), ({"temperature": math.nan}, "--temperature"),
     ({"temperature": "hot"}, "--temperature"), ({"stop": "first"}, "--stop"),
     ({"guidance": -1.0}, "--guidance"), ({"guidance": math.inf}, "--guidance"),
+    ({"contrast": -0.1}, "--side-contrast"), ({"contrast": math.nan}, "--side-contrast"),
 ])
 def test_bad_values_are_one_line_errors_naming_the_flag(kwargs, flag):
     with pytest.raises(PromptError, match=flag) as info:
@@ -50,7 +53,9 @@ def test_bad_values_are_one_line_errors_naming_the_flag(kwargs, flag):
 
 @pytest.mark.parametrize("extra, needle", [({"stop": "x"}, r'extra\["stop"\] is \'x\''),
                                            ({"top_k": -3}, r'extra\["top_k"\] is -3'),
-                                           ({"top_k": "5"}, r'extra\["top_k"\] is \'5\'')])
+                                           ({"top_k": "5"}, r'extra\["top_k"\] is \'5\''),
+                                           ({"contrast": -1}, r'extra\["contrast"\] is -1'),
+                                           ({"contrast": "1"}, r'extra\["contrast"\] is \'1\'')])
 def test_an_unusable_recommendation_is_refused(extra, needle):
     with pytest.raises(PromptError, match=needle):
         Sampling().resolve(extra, "ck")
@@ -60,15 +65,15 @@ def test_options_are_the_samplers_keywords_of_a_resolved_value_only():
     with pytest.raises(ValueError, match="not resolved"):
         Sampling().options()
     assert Sampling().resolve(SHIPPED).options() == {"greedy": False, "top_k": 5, "temperature": 1.0,
-                                                     "stop": "mean", "guidance": 3.0}
+                                                     "stop": "mean", "guidance": 3.0, "contrast": 0.5}
     assert Sampling().resolve({}).options()["top_k"] is None            # 0: every id
 
 
 def test_label_names_what_differs_from_the_official_sampler():
     assert Sampling().resolve({}).label() == ""
-    assert Sampling().resolve(SHIPPED).label() == "guidance 3, stop mean, top-k 5"
+    assert Sampling().resolve(SHIPPED).label() == "guidance 3, stop mean, top-k 5, side contrast 0.5"
     assert Sampling(temperature=0.9).resolve({}).label() == "temperature 0.9"
-    assert Sampling(greedy=True, temperature=0.9).resolve(SHIPPED).label() == "guidance 3, stop mean"  # argmax: no draws
+    assert Sampling(greedy=True, temperature=0.9).resolve(SHIPPED).label() == "guidance 3, stop mean, side contrast 0.5"
 
 
 def test_flags_round_trip_through_the_shared_parser():
@@ -76,10 +81,33 @@ def test_flags_round_trip_through_the_shared_parser():
     add_sampling_arguments(p)
     assert Sampling.from_args(p.parse_args([])) == Sampling()
     got = Sampling.from_args(p.parse_args(["--top-k", "0", "--stop", "any", "--guidance", "2", "--temperature", "0.8",
-                                           "--greedy"]))
-    assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0)
+                                           "--greedy", "--side-contrast", "0.25"]))
+    assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0, contrast=0.25)
     with pytest.raises(PromptError, match="--top-k"):
         Sampling.from_args(p.parse_args(["--top-k", "-2"]))
+
+
+class _WordEncoder:
+    """A fake text encoder: each text's vector counts its words 'left' and 'right' (and records what it encoded)."""
+    dim = 2
+
+    def __init__(self):
+        self.seen = []
+
+    def encode(self, texts):
+        self.seen += list(texts)
+        return torch.tensor([[t.split().count("left"), t.split().count("right")] for t in texts], dtype=torch.float32)
+
+
+def test_conditions_give_the_mirrored_prompt_as_the_negative_only_with_a_contrast():
+    enc, texts = _WordEncoder(), ["wave the left hand", "jump", "Right foot, then left foot and left hand"]
+    off = Sampling(contrast=0.0).conditions(enc, texts, repeat=2)
+    assert off["negative"] is None and off["cond"].tolist() == [[1, 0], [1, 0], [0, 0], [0, 0], [2, 0], [2, 0]]
+    enc.seen.clear()
+    on = Sampling(contrast=1.0).conditions(enc, texts)
+    assert on["cond"].tolist() == [[1, 0], [0, 0], [2, 0]] and on["negative"].tolist() == [[0, 1], [0, 0], [0, 2]]
+    # only the prompts the mirror changes are encoded a second time ("Right" keeps its capital: "Left foot, ...")
+    assert enc.seen == texts + ["wave the right hand", "Left foot, then right foot and right hand"]
 
 
 @pytest.mark.parametrize("stop", ["any", "mean"])
