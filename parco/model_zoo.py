@@ -132,13 +132,13 @@ class Sampling:
     """How tokens are drawn (``parco.sampling.sample``'s options), as one value from the flags (``from_args``)
     through ``TextToMotion``, ``parco run`` and the evaluation's ``CheckpointGenerator``.
 
-    ``top_k``, ``stop`` and ``guidance`` left None are filled by ``resolve``: with the checkpoint's recommendation
-    (``extra["top_k" | "stop" | "guidance"]``, recorded when a model is shipped: docs/training.md), or with
-    ``official=True`` with the official sampler's values (every id, stop rule "any", guidance 1), which
-    ``parco eval`` uses unless told. ``top_k`` 0 = sample from every id. ``contrast`` (side contrast, 0 = off):
-    the sampler's ``contrast`` scale with the condition of the prompt's left-right mirror image
-    (``parco.text.swap_left_right``) as the negative (``conditions``). Values are checked on construction
-    (one-line ``PromptError``)."""
+    ``top_k``, ``stop``, ``guidance`` and ``contrast`` left None are filled by ``resolve``: with the checkpoint's
+    recommendation (``extra["top_k" | "stop" | "guidance" | "contrast"]``, recorded when a model is shipped:
+    docs/training.md), or with ``official=True`` with the official sampler's values (every id, stop rule "any",
+    guidance 1, no contrast), which ``parco eval`` uses unless told. ``top_k`` 0 = sample from every id.
+    ``contrast`` (side contrast, 0 = off): the sampler's ``contrast`` scale with the condition of the prompt's
+    left-right mirror image (``parco.text.swap_left_right``) as the negative (``conditions``). Values are checked on
+    construction (one-line ``PromptError``)."""
 
     greedy: bool = False
     top_k: int | None = None

@@ -40,9 +40,10 @@ class StageFailed(BridgeError):
 
     exit_code = 3
 
-    def __init__(self, stage: str, message: str, out_dir: Path | None = None):
+    def __init__(self, stage: str, message: str, out_dir: Path | None = None, removed: Path | None = None):
         self.stage, self.message, self.out_dir = stage, message, out_dir
-        where = f" (outputs so far in {out_dir})" if out_dir else ""
+        where = f" (outputs so far in {out_dir})" if out_dir else \
+            f" (nothing was written; {removed} was removed)" if removed else ""
         super().__init__(f"stage '{stage}' failed: {message}{where}")
 
 
@@ -346,7 +347,7 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         if made and not any(out.iterdir()):
             for d in made:
                 d.rmdir()
-            return StageFailed(name, message)
+            return StageFailed(name, message, removed=out)   # the banner named it
         return StageFailed(name, message, out)
 
     def stage(name: str, fn):

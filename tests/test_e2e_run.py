@@ -51,6 +51,7 @@ def test_run_stops_at_first_failing_stage(tmp_path):
     assert len(err) == 1 and "stage 'generate' failed" in err[0], proc.stderr
     # nothing was written, so the directories it made (r/ and r/s/) are gone and the message points to none
     assert not (tmp_path / "r").exists() and "outputs so far" not in err[0]
+    assert f"nothing was written; {tmp_path / 'r' / 's'} was removed" in err[0]   # the banner had named it
     (tmp_path / "mine").mkdir()   # a directory the user made stays
     assert run(tmp_path / "mine").returncode == 3 and (tmp_path / "mine").is_dir()
 

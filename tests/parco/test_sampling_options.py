@@ -144,10 +144,10 @@ def _differs(a, b) -> bool:
 
 
 @pytest.mark.parametrize("field, official, words", [("guidance", 1.0, "guidance {:g}"), ("stop", "any", "stop {}"),
-                                                    ("top_k", 0, "top-k {}")])
+                                                    ("top_k", 0, "top-k {}"), ("contrast", 0.0, "side contrast {:g}")])
 def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded, field, official, words):
     """Each recommended setting is what a call without it samples with, its motion's source names it, and the
-    official value samples differently."""
+    official value samples differently (the prompt names a side, so the side contrast acts on it)."""
     rec = getattr(embedded.sampling(), field)
     assert rec == embedded.ckpt.extra[field] != official
     assert field != "guidance" or embedded.ckpt.extra["cond_drop"] > 0
@@ -157,5 +157,5 @@ def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded
     off = [embedded.generate_full(text, seed=s, sampling=Sampling(**{field: official})) for s in seeds]
     assert not _differs(default[0], same)
     label = words.format(rec)
-    assert label in default[0].motion.source and label.split()[0] not in off[0].motion.source
+    assert label in default[0].motion.source and label.rsplit(" ", 1)[0] not in off[0].motion.source
     assert any(_differs(d, o) for d, o in zip(default, off))
