@@ -216,4 +216,5 @@ def load_checkpoint(directory: str | Path, *, map_location: str | torch.device =
     return ckpt
 
 
-__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_extra", "migrate_transformer_v1", "SCHEMA", "SCHEMA_V1"]
+__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_extra", "migrate_transformer_v1", "SCHEMA",
+           "SCHEMA_V1"]
