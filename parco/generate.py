@@ -5,8 +5,9 @@ Options: ``--seed N`` (categorical sampling is reproducible per seed), ``--lengt
 ``--checkpoint DIR`` (default: the embedded model), ``--text-feature FEAT.npy`` (a
 precomputed condition vector used instead of the text encoder), ``--greedy``, ``--top-k K``,
 ``--temperature T``, ``--stop any|mean`` (the sampler's stop rule, ``parco.sampling.sample``),
-``--guidance S`` (classifier-free guidance scale, 1 = off); ``--top-k``, ``--stop`` and ``--guidance`` default to
-the checkpoint's recommended ones (``model_zoo.Sampling``; the official sampler's where it names none),
+``--guidance S`` (classifier-free guidance scale, 1 = off), ``--side-contrast M`` (0 = off; not with
+``--text-feature``, which has no prompt to mirror); ``--top-k``, ``--stop``, ``--guidance`` and ``--side-contrast``
+default to the checkpoint's recommended ones (``model_zoo.Sampling``; the official sampler's where it names none),
 ``--candidates N`` (N samples in one batch, the best text match of the shipped corpus evaluator
 is kept; clips under 1 s last), ``--save-tokens TOKENS.npz`` (the sampled ids per part, official
 part order, schema ``ParcoSampleTokens/1``: one (L,) int64 array per part name, ``parts``, ``length``).
@@ -94,7 +95,7 @@ def _best_candidate(model, text: str, args, how):
                          "use --candidates 1)")
     i = pick_candidate([float(m.duration_s < MIN_CANDIDATE_S) for m in pool], match)
     timings = {"sample_decode_s": t1 - t0, "rank_s": time.perf_counter() - t1}
-    return Generation(pool[i], {}, seed, timings, candidate=i, match=match)
+    return Generation(pool[i], {}, seed, timings, candidate=i, match=match, sampling=model.sampling(how))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -146,7 +147,7 @@ def main(args: argparse.Namespace) -> int:
         save_npz(args.save_tokens, TOKENS_SCHEMA, arrays | {"parts": np.array(list(gen.tokens)),
                                                            "length": len(next(iter(gen.tokens.values())))})
     m = gen.motion
-    label = model.sampling(how).label()
+    label = gen.sampling.label()
     seed = ("greedy" if gen.seed is None else f"seed {gen.seed}") + (f", {label}" if label else "")
     pick = (f", candidate {gen.candidate} of {args.candidates}, text match "
             + " / ".join(f"{x:.3f}" for x in gen.match)) if gen.candidate is not None else ""

@@ -262,6 +262,7 @@ class Generation:
     timings: dict[str, float] = field(default_factory=dict)
     candidate: int | None = None   # index of the kept sample when several were ranked (``parco generate --candidates``)
     match: list | None = None      # every candidate's text match then (``parco.pipeline.candidate_match``)
+    sampling: "Sampling | None" = None   # the resolved sampling used (without side contrast for a precomputed cond)
 
 
 class TextToMotion:
@@ -339,7 +340,7 @@ class TextToMotion:
         motion = self._decode(ids, text, seed, how)
         timings["decode_s"] = time.perf_counter() - t0
         tokens = {name: ids[name][0].numpy() for name in res.part_names}
-        return Generation(motion, tokens, seed, timings)
+        return Generation(motion, tokens, seed, timings, sampling=how)
 
     def generate_batch(self, text: str, n: int, *, seed: int | None = None, length_s: float | None = None,
                        sampling: Sampling | None = None) -> list:

@@ -86,6 +86,26 @@ def test_text_feature_replaces_encoder(ckpt_dir, tmp_path, capsys):
     assert rc == 2 and f"expects {dim}" in err and len(err.strip().splitlines()) == 1
 
 
+def test_side_contrast_needs_the_prompt_and_the_summary_says_what_was_used(ckpt_dir, tmp_path, capsys):
+    """With the prompt the side contrast changes the greedy tokens of a prompt that names a side and is named; a
+    precomputed condition has no prompt to mirror, so it samples without it and the summary does not claim it."""
+    model = load_checkpoint(ckpt_dir)
+    feat = tmp_path / "feat.npy"
+    np.save(feat, model.condition(PROMPT)[0].numpy())
+    runs = {}
+    for name, extra in (("plain", []), ("contrast", ["--side-contrast", "4"]),
+                        ("feature", ["--side-contrast", "4", "--text-feature", str(feat)])):
+        rc, out, err = _run(capsys, PROMPT, "-o", str(tmp_path / f"{name}.npz"), "--checkpoint", str(ckpt_dir),
+                            "--greedy", "--length", "2", "--save-tokens", str(tmp_path / f"{name}_t.npz"), *extra)
+        assert rc == 0, err
+        runs[name] = (out, load_npz(tmp_path / f"{name}_t.npz", "ParcoSampleTokens/1"))
+    same = lambda a, b: all(np.array_equal(runs[a][1][p.value], runs[b][1][p.value]) for p in PARTS)  # noqa: E731
+    assert "side contrast 4" in runs["contrast"][0] and "side contrast 4" in HumanMotion.load(
+        tmp_path / "contrast.npz").source
+    assert not same("plain", "contrast")
+    assert same("plain", "feature") and "side contrast" not in runs["feature"][0]
+
+
 @pytest.mark.parametrize("text, extra, needle", [
     ("", [], "empty"), ("   \t ", [], "empty"), ("walk \udcff\udcfe", [], "UTF-8"),
     (PROMPT, ["--length", "0.5"], "outside 1-10 s"), (PROMPT, ["--length", "11"], "outside 1-10 s"),
