@@ -56,14 +56,16 @@ def test_bad_scales_are_refused(model, bad):
         sample(model.eval(), cond, guidance=2.0, draft="bf16")
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("guidance", [1.0, 2.5])
-def test_side_contrast_equals_the_reference_per_sample(model, guidance):
+def test_side_contrast_equals_the_reference_per_sample(model, guidance, backend):
     """``u + s (c - u) + m (c - n)`` with a negative condition per sample, against the full recompute."""
+    need(backend, model)
     g = torch.Generator().manual_seed(12)
     cond, negative = torch.randn(4, COND, generator=g), torch.randn(4, COND, generator=g)
-    res = sample(model, cond, guidance=guidance, negative=negative, contrast=0.7, return_logits=True, backend="torch")
+    res = sample(model, cond, guidance=guidance, negative=negative, contrast=0.7, return_logits=True, backend=backend)
     ref = reference(model, cond, guidance=guidance, negative=negative, contrast=0.7)
-    plain = sample(model, cond, guidance=guidance, backend="torch")
+    plain = sample(model, cond, guidance=guidance, backend=backend)
     assert not torch.equal(plain.tokens, res.tokens) or not torch.equal(plain.lengths, res.lengths)
     for b, (tokens, logits) in enumerate(ref):
         n = int(res.lengths[b])
