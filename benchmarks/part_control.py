@@ -45,15 +45,14 @@ def by_phase(rows: list[dict]) -> dict[int, dict]:
     return out
 
 
-def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], dataset: str, n_prompts: int,
-            n_lr: int, classifier: str, log, top_ks: tuple[int, ...] = (0,),
-            contrasts: tuple[float, ...] = (0.0,)) -> list[dict]:
+def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompts: int, n_lr: int, classifier: str,
+            log) -> list[dict]:
+    """One row per ``model_zoo.Sampling`` of ``samplings`` (their None fields: the official values)."""
     import torch
 
     from parco.eval import part_control as PC
     from parco.eval.part_classifier import PartClassifier
     from parco.eval.sources import CheckpointGenerator, load_bundle
-    from parco.model_zoo import Sampling
 
     torch.set_num_threads(1)
     clf = PartClassifier.load(classifier)
@@ -62,13 +61,13 @@ def measure(ckpt: str, scales: list[float], stops: list[str], seeds: list[int], 
     held = [c for c in test if c.heldout] or test
     pool = PC.left_right_pool(dataset, test)
     encoder, rows = None, []
-    for g, stop, k, m in [(g, stop, k, m) for g in scales for stop in stops for k in top_ks for m in contrasts]:
+    for how in samplings:
+        gen = CheckpointGenerator(bundle, encoder=encoder, sampling=how)
+        encoder = gen.encoder
+        g, stop, k, m = gen.sampling.guidance, gen.sampling.stop, gen.sampling.top_k, gen.sampling.contrast
         row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "contrast": m, "seeds": seeds,
                "part_accuracy": [], "left_right": [], "left_right_swapped": [], "left_right_side": [], "per_part": [],
                "per_prompt": []}
-        gen = CheckpointGenerator(bundle, encoder=encoder,
-                                  sampling=Sampling(guidance=g, stop=stop, top_k=k, contrast=m))
-        encoder = gen.encoder
         for seed in seeds:
             t0 = time.time()
             pa = PC.part_accuracy(clf, held, gen.generate, seed=seed, max_prompts=n_prompts, per_prompt=True)
@@ -110,7 +109,7 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from parco.eval.assets import DEFAULT_CLASSIFIER
-    from parco.model_zoo import STOP_RULES
+    from parco.model_zoo import PromptError, Sampling
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", nargs="+", default=["parco/assets/default"])
@@ -128,15 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--classifier", default=str(DEFAULT_CLASSIFIER))
     ap.add_argument("-o", "--output", type=Path, default=None, help="write the rows as JSON")
     args = ap.parse_args(argv)
-    if bad := [x for x in args.stop if x not in STOP_RULES]:
-        print(f"part_control: --stop {','.join(bad)}: expected one or more of {', '.join(STOP_RULES)}", file=sys.stderr)
-        return 2
-    if any(k < 0 for k in args.top_k):
-        print(f"part_control: --top-k {args.top_k}: expected integers >= 0 (0 = no top-k)", file=sys.stderr)
-        return 2
-    if not all(np.isfinite(m) and m >= 0 for m in args.side_contrast):
-        print(f"part_control: --side-contrast {args.side_contrast}: expected finite scales >= 0 (0 = off)",
-              file=sys.stderr)
+    try:     # every combination of the lists, each value checked by Sampling (one line naming the flag)
+        samplings = [Sampling(guidance=g, stop=stop, top_k=k, contrast=m) for g in args.guidance for stop in args.stop
+                     for k in args.top_k for m in args.side_contrast]
+    except PromptError as exc:
+        print(f"part_control: {exc}", file=sys.stderr)
         return 2
     if not (Path(args.dataset) / "test.txt").is_file():
         print(f"part_control: --dataset {args.dataset} has no test.txt; expected a corpus folder "
@@ -144,8 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     rows = [r for ck in args.checkpoint
-            for r in measure(ck, args.guidance, args.stop, args.seeds, args.dataset, args.prompts, args.left_right,
-                             args.classifier, log, tuple(args.top_k), tuple(args.side_contrast))]
+            for r in measure(ck, samplings, args.seeds, args.dataset, args.prompts, args.left_right,
+                             args.classifier, log)]
     print(table(rows))
     if args.output:
         args.output.write_text(json.dumps(rows, indent=1))
