@@ -169,25 +169,19 @@ def sampling_record(how, bundle=None, name: str = "") -> dict:
 def sampling_note(bundle, sampling, name) -> str | None:
     """The line that says eval samples with the official value of a setting the checkpoint recommends otherwise
     (``sampling``'s fields left None only; None when nothing differs)."""
-    from parco.model_zoo import Sampling
+    from parco.model_zoo import OFFICIAL_SAMPLING, Sampling
 
     if bundle is None or bundle.transformer is None:
         return None
     sampling = sampling or Sampling()
     rec = sampling.resolve(bundle.extra, name)
     official, recommended = [], []
-    if sampling.guidance is None and rec.guidance != 1.0:
-        official.append("guidance 1")
-        recommended.append(f"--guidance {rec.guidance:g}")
-    if sampling.stop is None and rec.stop != "any":
-        official.append("stop rule any")
-        recommended.append(f"--stop {rec.stop}")
-    if sampling.top_k is None and rec.top_k:
-        official.append("every id (no top-k)")
-        recommended.append(f"--top-k {rec.top_k}")
-    if sampling.contrast is None and rec.contrast:
-        official.append("no side contrast")
-        recommended.append(f"--side-contrast {rec.contrast:g}")
+    for key, said, flag in (("guidance", "guidance 1", "--guidance {:g}"), ("stop", "stop rule any", "--stop {}"),
+                            ("top_k", "every id (no top-k)", "--top-k {}"),
+                            ("contrast", "no side contrast", "--side-contrast {:g}")):
+        if getattr(sampling, key) is None and getattr(rec, key) != OFFICIAL_SAMPLING[key]:
+            official.append(said)
+            recommended.append(flag.format(getattr(rec, key)))
     if not official:
         return None
     return (f"note: sampling with {' and '.join(official)} (the official protocol); {name} recommends "
