@@ -736,7 +736,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     ``negative`` (B, cond_dim) with ``contrast`` ``m`` > 0 (not in the paper; 0 = off): every sample also runs on
     its negative condition and decides from ``u + s * (c - u) + m * (c - n)`` (``n``: its negative logits), i.e. it
     is pushed away from what the negative condition asks for; a row whose negative equals its condition is
-    unchanged. ``parco.model_zoo`` passes the left-right mirrored prompt ("side contrast"). One more set of rows.
+    unchanged (when every row's does, the extra rows are not run). ``parco.model_zoo`` passes the left-right mirrored prompt ("side contrast"). One more set of rows.
     """
     cfg = model.cfg
     if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
@@ -761,8 +761,10 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         if draft is not None:
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
                                       return_logits, greedy, backend)
+        # a negative equal to its condition adds exactly 0: no rows for it (e.g. prompts that name no side)
+        needed = contrast and not torch.equal(negative, cond)
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision, stop, backend, guidance, negative if contrast else None, contrast)
+                       return_logits, precision, stop, backend, guidance, negative if needed else None, contrast)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,

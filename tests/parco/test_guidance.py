@@ -79,8 +79,16 @@ def test_contrast_zero_or_a_negative_equal_to_the_condition_changes_nothing(mode
     off = sample(model, cond, guidance=2.0, negative=torch.randn(3, COND), contrast=0.0, return_logits=True)
     assert torch.equal(plain.tokens, off.tokens) and torch.equal(plain.logits, off.logits)
     same = sample(model, cond, guidance=2.0, negative=cond.clone(), contrast=1.5, return_logits=True)
-    assert torch.equal(plain.tokens, same.tokens)
-    torch.testing.assert_close(same.logits, plain.logits, atol=1e-5, rtol=1e-5)
+    assert torch.equal(plain.tokens, same.tokens) and torch.equal(same.logits, plain.logits)   # no extra rows run
+    neg = cond.clone()
+    neg[0] += 1.0                        # one row differs: the others' negatives still add nothing
+    mixed = sample(model, cond, guidance=2.0, negative=neg, contrast=1.5, return_logits=True)
+    for b in (1, 2):
+        n = int(plain.lengths[b])
+        assert int(mixed.lengths[b]) == n and torch.equal(mixed.tokens[b, :, :n], plain.tokens[b, :, :n])
+        # the passes differ by float32 rounding only (another batch size); u + s (c - u) + m (c - n) scales that by
+        # 2s - 1 + 2m = 6
+        torch.testing.assert_close(mixed.logits[b, :, :n + 1], plain.logits[b, :, :n + 1], atol=6e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("bad", [-0.5, float("nan"), float("inf")])
