@@ -303,7 +303,7 @@ class TextToMotion:
 
     def sampling(self, sampling: Sampling | None = None) -> Sampling:
         """What a call with ``sampling`` samples with: its None fields filled with this checkpoint's recommended
-        top-k, stop rule and guidance scale (``Sampling.resolve``; ``None``: all of them)."""
+        top-k, stop rule, guidance scale and side contrast (``Sampling.resolve``; ``None``: all of them)."""
         return (sampling or Sampling()).resolve(self.ckpt.extra, self.name)
 
     def generate(self, text: str, *, seed: int | None = None, length_s: float | None = None,

@@ -100,8 +100,8 @@ def generate(text: str, *, seed: int | None = None, length_s: float | None = Non
     """Text → ``HumanMotion`` with the embedded model (or ``checkpoint``); stance feet planted
     (``cleanup``) unless ``clean_feet=False``.  ``candidates > 1`` samples that many in one batch
     and returns the one ``select_candidate`` ranks first with ``candidate_match`` (cleaned; needs ``clean_feet``).
-    ``sampling``: a ``model_zoo.Sampling`` (None, or its None fields: the checkpoint's recommended top-k, stop rule and
-    guidance scale; ``TextToMotion.sampling``)."""
+    ``sampling``: a ``model_zoo.Sampling`` (None, or its None fields: the checkpoint's recommendation;
+    ``TextToMotion.sampling``)."""
     if candidates > 1:
         if not clean_feet:
             raise BridgeError("candidates > 1 ranks cleaned motions; it needs clean_feet=True")
