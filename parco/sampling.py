@@ -736,7 +736,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     ``negative`` (B, cond_dim) with ``contrast`` ``m`` > 0 (not in the paper; 0 = off): every sample also runs on
     its negative condition and decides from ``u + s * (c - u) + m * (c - n)`` (``n``: its negative logits), i.e. it
     is pushed away from what the negative condition asks for; a row whose negative equals its condition is
-    unchanged (when every row's does, the extra rows are not run). ``parco.model_zoo`` passes the left-right mirrored prompt ("side contrast"). One more set of rows.
+    unchanged and runs no extra row. ``parco.model_zoo`` passes the left-right mirrored prompt ("side
+    contrast"). One more row per sample whose negative differs.
     """
     cfg = model.cfg
     if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
@@ -761,32 +762,39 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         if draft is not None:
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
                                       return_logits, greedy, backend)
-        # a negative equal to its condition adds exactly 0: no rows for it (e.g. prompts that name no side)
-        needed = contrast and not torch.equal(negative, cond)
+        # a negative equal to its condition adds exactly 0: no row for it (e.g. a prompt that names no side)
+        rows = (negative != cond).any(dim=1) if contrast else None
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision, stop, backend, guidance, negative if needed else None, contrast)
+                       return_logits, precision, stop, backend, guidance,
+                       negative if rows is not None and bool(rows.any()) else None, contrast, rows)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0):
+            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, rows=None):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
     guided = guidance != 1.0
-    # rows [cond; null (guided); negative (contrast)]: the extra copies follow the tokens of their sample
-    extra = ([torch.zeros_like(cond)] if guided else []) + ([negative] if negative is not None else [])
+    # rows [cond; null (guided); negative (contrast) of the samples in `has`]: the extra rows follow their sample's
+    # tokens; `has` marks, per active sample, whether it has a negative row
+    has = (rows if rows is not None else torch.ones(B, dtype=torch.bool, device=dev)) if negative is not None else None
+    extra = ([torch.zeros_like(cond)] if guided else []) + ([negative[has]] if has is not None else [])
     cond = torch.cat([cond, *extra])
-    copies = 1 + guided + (negative is not None)
+    copies = 1 + guided
 
     def step(tok, pos):
-        z = plan.step(tok if tok is None or copies == 1 else tok.repeat(copies, 1, 1), cond if tok is None else None,
-                      cache, pos, drop)[:, :, 0]
-        if copies == 1:
+        n = B if tok is None else tok.shape[0]                           # active samples
+        if tok is not None and cond.shape[0] > B:
+            tok = torch.cat([tok] * copies + ([tok[has]] if has is not None else []))
+        z = plan.step(tok, cond if tok is None else None, cache, pos, drop)[:, :, 0]
+        if z.shape[0] == n:
             return z
-        c, *rest = z.chunk(copies)
-        out = rest[0] + guidance * (c - rest[0]) if guided else c
-        return out + contrast * (c - rest[-1]) if negative is not None else out
+        c = z[:n]
+        out = z[n:2 * n] + guidance * (c - z[n:2 * n]) if guided else c.clone()
+        if has is not None:
+            out[has] = out[has] + contrast * (c[has] - z[copies * n:])
+        return out
 
     cache = plan.new_cache(cond.shape[0])
     logits = step(None, 0)                                                # (B_active, P, K+1)
@@ -811,7 +819,8 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             break
         if bool(ended.any()):  # drop finished samples from the batch and the cache
             active, tok = active[live], tok[live]
-            plan.keep(cache, live.repeat(copies))
+            plan.keep(cache, torch.cat([live] * copies + ([live[has]] if has is not None else [])))
+            has = has[live] if has is not None else None
         logits = step(tok[:, :, None], k + 1)
     l_max = int(lengths.max()) if B else 0
     out = out[:, :, :l_max]

@@ -102,3 +102,21 @@ def test_bad_contrast_scales_are_refused(model, bad):
         sample(model, cond, contrast=1.0)                        # a contrast needs its negative
     with pytest.raises(ValueError, match="shape of cond"):
         sample(model, cond, negative=torch.zeros(2, COND), contrast=1.0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("guidance", [1.0, 2.0])
+def test_a_batch_mixing_rows_with_and_without_a_negative_equals_the_reference(model, guidance, backend):
+    """Only the samples whose negative differs run a negative row; each still decides as the full recompute."""
+    need(backend, model)
+    g = torch.Generator().manual_seed(14)
+    cond = torch.randn(5, COND, generator=g)
+    negative = cond.clone()
+    negative[[1, 3]] = torch.randn(2, COND, generator=g)
+    res = sample(model, cond, guidance=guidance, negative=negative, contrast=1.2, return_logits=True, backend=backend)
+    ref = reference(model, cond, guidance=guidance, negative=negative, contrast=1.2)
+    assert len({int(n) for n in res.lengths}) > 1, "the case must retire rows at different steps"
+    for b, (tokens, logits) in enumerate(ref):
+        n = int(res.lengths[b])
+        assert n == tokens.shape[1] and torch.equal(res.tokens[b, :, :n], tokens)
+        torch.testing.assert_close(res.logits[b, :, :logits.shape[1]], logits, atol=8e-5, rtol=1e-4)
