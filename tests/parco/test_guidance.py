@@ -107,7 +107,8 @@ def test_bad_contrast_scales_are_refused(model, bad):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("guidance", [1.0, 2.0])
 def test_a_batch_mixing_rows_with_and_without_a_negative_equals_the_reference(model, guidance, backend):
-    """Only the samples whose negative differs run a negative row; each still decides as the full recompute."""
+    """The sampler runs negative rows for samples 1 and 3 only; every sample, with or without one, still decides
+    as the full recompute while rows retire at different steps."""
     need(backend, model)
     g = torch.Generator().manual_seed(14)
     cond = torch.randn(5, COND, generator=g)
