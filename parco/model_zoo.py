@@ -201,8 +201,9 @@ class Sampling:
             raise PromptError(f'{where}["top_k"] is {top_k!r}; expected an integer >= 0')
         contrast = self.contrast if self.contrast is not None else \
             recommended.get("contrast", OFFICIAL_SAMPLING["contrast"])
-        if isinstance(contrast, bool) or not isinstance(contrast, (int, float)) or not np.isfinite(contrast) \
-                or contrast < 0:
+        from parco.sampling import guidance_ok  # the sampler owns the rule for a scale
+
+        if isinstance(contrast, bool) or not guidance_ok(contrast):
             raise PromptError(f'{where}["contrast"] is {contrast!r}; expected a finite number >= 0')
         return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast))
 

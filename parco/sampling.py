@@ -763,32 +763,31 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
             return _sample_with_draft(model, cond, precision, draft, draft_tokens, max_tokens, min_tokens,
                                       return_logits, greedy, backend)
         # a negative equal to its condition adds exactly 0: no row for it (e.g. a prompt that names no side)
-        rows = (negative != cond).any(dim=1) if contrast else None
+        has = (negative != cond).any(dim=1) if contrast else None
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
-                       return_logits, precision, stop, backend, guidance,
-                       negative if rows is not None and bool(rows.any()) else None, contrast, rows)
+                       return_logits, precision, stop, backend, guidance, negative, contrast,
+                       has if has is not None and bool(has.any()) else None)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, rows=None):
+            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
     guided = guidance != 1.0
-    # rows [cond; null (guided); negative (contrast) of the samples in `has`]: the extra rows follow their sample's
-    # tokens; `has` marks, per active sample, whether it has a negative row
-    has = (rows if rows is not None else torch.ones(B, dtype=torch.bool, device=dev)) if negative is not None else None
+    # rows [cond; null (guided); negative of the samples in `has` (contrast)]: the extra rows follow their sample's
+    # tokens; `has` (None: no negative rows) marks, per active sample, whether it has one
     extra = ([torch.zeros_like(cond)] if guided else []) + ([negative[has]] if has is not None else [])
     cond = torch.cat([cond, *extra])
-    copies = 1 + guided
+    copies, plain = 1 + guided, not extra
 
     def step(tok, pos):
         n = B if tok is None else tok.shape[0]                           # active samples
-        if tok is not None and cond.shape[0] > B:
+        if tok is not None and not plain:
             tok = torch.cat([tok] * copies + ([tok[has]] if has is not None else []))
         z = plan.step(tok, cond if tok is None else None, cache, pos, drop)[:, :, 0]
-        if z.shape[0] == n:
+        if plain:
             return z
         c = z[:n]
         out = z[n:2 * n] + guidance * (c - z[n:2 * n]) if guided else c.clone()

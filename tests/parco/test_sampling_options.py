@@ -55,7 +55,9 @@ def test_bad_values_are_one_line_errors_naming_the_flag(kwargs, flag):
                                            ({"top_k": -3}, r'extra\["top_k"\] is -3'),
                                            ({"top_k": "5"}, r'extra\["top_k"\] is \'5\''),
                                            ({"contrast": -1}, r'extra\["contrast"\] is -1'),
-                                           ({"contrast": "1"}, r'extra\["contrast"\] is \'1\'')])
+                                           ({"contrast": "1"}, r'extra\["contrast"\] is \'1\''),
+                                           ({"contrast": True}, r'extra\["contrast"\] is True'),
+                                           ({"contrast": math.inf}, r'extra\["contrast"\] is inf')])
 def test_an_unusable_recommendation_is_refused(extra, needle):
     with pytest.raises(PromptError, match=needle):
         Sampling().resolve(extra, "ck")
