@@ -5,7 +5,8 @@ and prints one row per run (the stage it stopped at and why, the balance mode's 
 retime factor), then per-stage medians and the whole wall time.  A run whose dynamic-gait plan
 fails the check re-plans once with the static gait (``parco.pipeline.needs_static_fallback``);
 its retarget and check times are the sums of both tries; so are those of a run whose candidate fails
-and the next one of the ranking is tried (column "cand": the candidate used, "+N": after N failed).
+and the next one is tried (every candidate's dynamic gait in ranking order, then the static gait of those
+whose dynamic plan failed; column "cand": the candidate used, "+N": after N failed attempts).
 ``--configs default,clean1,raw`` runs every seed in each configuration side by side (the default; the
 foot cleanup with a single sample; no foot cleanup).
 
@@ -54,8 +55,8 @@ def one_run(text: str, length: str, seed: int, out: Path, stream: str, extra: li
             times["gait"] = (g.group(1) + ("*" if g.group(2) else "")) if g else "none"
             times["retime"] = float(r.group(1)) if r else None
         f = (re.match(r"\s+generate\s+[\d.]+ s\s+(\d+) frames", line)
-             or re.match(r"\s+(?:cleanup\s+[\d.]+ s|next)\s+candidate (\d+) of \d+(?: \(rank \d+\))?, (\d+) frames",
-                         line))
+             or re.match(r"\s+(?:cleanup\s+[\d.]+ s|next|static)\s+candidate (\d+) of \d+(?: \(rank \d+\))?, "
+                         r"(\d+) frames", line))
         if f:
             times["frames"] = int(f.groups()[-1])
             if len(f.groups()) == 2:

@@ -309,10 +309,12 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     feet are planted (``cleanup`` stage) and the model's raw output is kept as ``motion_raw.npz``.
     ``candidates > 1``: the generate stage samples that many in one batch and the cleanup stage
     ranks them (``rank_candidates`` with the text match) and keeps the first (its raw form is
-    ``motion_raw.npz``); when it fails ``retarget`` or ``check`` (after the static fallback), the next
-    of that ranking replaces it, files included, until one passes (``StageFailed`` when none does;
-    ``RunResult.candidates`` and ``report.json`` ``extra.candidate`` say which was used and why the
-    others failed; ``force`` keeps the first).  Default ``RUN_CANDIDATES`` with the cleanup, 1 without.
+    ``motion_raw.npz``); when it fails ``retarget`` or ``check``, the next of that ranking replaces it,
+    files included, until one passes: first every candidate on the dynamic gait (human pace), then the
+    slow static gait of those whose dynamic plan failed the check, in ranking order (``StageFailed``
+    when none passes; ``RunResult.candidates`` and ``report.json`` ``extra.candidate`` say which was
+    used and why the attempts before failed; ``force`` keeps the first).  A single sample re-plans on
+    the static gait at once.  Default ``RUN_CANDIDATES`` with the cleanup, 1 without.
     ``sampling``: as for ``generate``."""
     if candidates is None:
         candidates = RUN_CANDIDATES if clean_feet else 1
@@ -428,7 +430,9 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         result.cleanup = rep.to_dict()
         return cleaned, f"{rep.summary()} -> {write_motion(cleaned)}", True
 
-    plan: dict = {"gait": "dynamic", "fallback_from": None}
+    # the current attempt: gait, fallback_from (the dynamic verdict a static plan replaces), static_from (set by
+    # a failed dynamic check), replan (re-plan static at once), summary, report
+    plan: dict = {"gait": "dynamic", "fallback_from": None, "static_from": None, "replan": True}
 
     def do_retarget():
         traj, quality = retarget(motion, robot_spec, balance=balance, gait=plan["gait"])
@@ -487,10 +491,12 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         plan["report"] = report
         verdict = "PASS" if report.passed else f"FAIL ({report.reason})"
         if needs_static_fallback(summ, report) and not force:
-            plan["fallback_from"] = {"gait": "dynamic", "passed": False, "reason": report.reason,
-                                     "retime_factor": summ.get("retime_factor")}
-            plan["gait"] = "static"
-            return report, f"balance {verdict} with the dynamic gait -> re-planning with the static gait", True
+            plan["static_from"] = {"gait": "dynamic", "passed": False, "reason": report.reason,
+                                   "retime_factor": summ.get("retime_factor")}
+            if plan["replan"]:
+                return report, f"balance {verdict} with the dynamic gait -> re-planning with the static gait", True
+            return report, (f"balance {verdict} with the dynamic gait (its static gait comes after the other "
+                            f"candidates' dynamic plans)"), False
         return report, f"balance {verdict} -> {path}", bool(report.passed) or force
 
     def do_stream():
@@ -503,13 +509,18 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         rate_s = f" at {rate:.0f} Hz" if isinstance(rate, (int, float)) else ""
         return summary, f"{cycles} cycles to {port}{rate_s} -> {path}", not summary.get("errors")
 
-    def attempt():
-        """Retarget and check the current motion (with the static fallback); StageFailed when it fails."""
+    def attempt(static_from: dict | None = None, replan: bool = True):
+        """Retarget and check the current motion; StageFailed when it fails.  On the dynamic gait by default, and
+        with ``replan`` a failed dynamic plan is re-planned once on the static gait; ``static_from`` (the dynamic
+        attempt's verdict): on the static gait only.  ``plan["static_from"]`` is set when the dynamic plan failed
+        the check (the static gait may pass)."""
         nonlocal traj, report
-        plan.update(gait="dynamic", fallback_from=None, report=None)
+        plan.update(gait="static" if static_from else "dynamic", fallback_from=static_from, report=None,
+                    static_from=None, replan=replan)
         traj = stage("retarget", do_retarget)
         report = stage("check", do_check)
-        if plan["gait"] == "static" and plan["fallback_from"] and not report.passed:   # once
+        if replan and plan["static_from"] is not None:   # once
+            plan.update(gait="static", fallback_from=plan["static_from"])
             traj = stage("retarget", do_retarget)
             report = stage("check", do_check)
         return traj, report
@@ -521,34 +532,50 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         motion = stage("cleanup", do_cleanup)
     if not ranking:
         traj, report = attempt()
-    else:       # the next candidate of the same ranking when one fails retarget or check (not with --force)
+    else:
+        # the dynamic gait of every candidate in ranking order first, then the slow static gait of those whose
+        # dynamic plan failed the check, in the same order (not with --force: the first candidate only)
         order = ranking["r"].order
         result.candidates = {"used": order[0], "of": candidates, "order": list(order), "tried": []}
-        for n, i in enumerate(order):
+        queue = [(i, None) for i in order]         # (candidate, its failed dynamic attempt when on the static gait)
+        n = 0
+        while True:
+            i, static_from = queue[n]
+            rank = order.index(i) + 1
             if n:
                 motion, rep = ranking["r"].cleaned[i]
                 result.candidates["used"] = i
                 path = use_candidate(i, rep)
-                say(f"  next      candidate {i} of {candidates} (rank {n + 1}), {motion.n_frames} frames: "
-                    f"{rep.summary()} -> {path}")
+                if static_from:
+                    say(f"  static    candidate {i} of {candidates} (rank {rank}), {motion.n_frames} frames, on the "
+                        f"static gait (its dynamic plan failed): {rep.summary()} -> {path}")
+                else:
+                    say(f"  next      candidate {i} of {candidates} (rank {rank}), {motion.n_frames} frames: "
+                        f"{rep.summary()} -> {path}")
             try:
-                traj, report = attempt()
+                traj, report = attempt(static_from, replan=False)
                 break
             except StageFailed as exc:
                 if force:       # --force keeps the first candidate: no next one after any failure
                     raise
                 checked = exc.stage == "check" and plan.get("report") is not None
                 why = plan["report"].reason if checked else exc.message
-                result.candidates["tried"].append({"candidate": i, "stage": exc.stage, "reason": why})
-                if n == len(order) - 1:
-                    tried = "; ".join(f"{t['candidate']} ({t['stage']}: {_first_clause(t['reason'])})"
-                                      for t in result.candidates["tried"])
-                    raise StageFailed(exc.stage, f"all {candidates} candidates failed, in ranking order: {tried}; "
+                result.candidates["tried"].append({"candidate": i, "gait": plan["gait"], "stage": exc.stage,
+                                                   "reason": why})
+                if plan["static_from"] is not None:
+                    queue.append((i, plan["static_from"]))
+                n += 1
+                if n == len(queue):
+                    tried = "; ".join(f"{t['candidate']} ({t['gait']} gait, {t['stage']}: "
+                                      f"{_first_clause(t['reason'])})" for t in result.candidates["tried"])
+                    raise StageFailed(exc.stage, f"all {candidates} candidates failed, in the order tried: {tried}; "
                                       f"the out dir holds candidate {i}'s contracts", out) from exc
-                say(f"  candidate {i} failed the {exc.stage} stage; trying the next in the ranking")
+                nxt = f"candidate {queue[n][0]} on the static gait" if queue[n][1] else "the next in the ranking"
+                say(f"  candidate {i} failed the {exc.stage} stage on the {plan['gait']} gait; trying {nxt}")
         if len(result.candidates["tried"]):
-            say(f"  candidate {result.candidates['used']} of {candidates} used after "
-                + ", ".join(f"{t['candidate']} ({t['stage']})" for t in result.candidates["tried"]) + " failed")
+            say(f"  candidate {result.candidates['used']} of {candidates} ({plan['gait']} gait) used after "
+                + ", ".join(f"{t['candidate']} ({t['gait']} {t['stage']})" for t in result.candidates["tried"])
+                + " failed")
     if port:
         stage("stream", do_stream)
     say(f"  total     {result.total_s:6.2f} s")
@@ -572,9 +599,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help=f"sample N motions in one batch and keep the best match of the text (corpus evaluator) "
                         f"among those whose pelvis stays within {BALANCE_SLACK_M * 100:.0f} cm of the most balanced "
                         f"one's distance from the planted feet, flights ranked last (parco.pipeline.rank_candidates); "
-                        f"when it fails retargeting or the balance check, the next one of that ranking is tried. "
-                        f"Default "
-                        f"{RUN_CANDIDATES} (1 with --no-foot-cleanup)")
+                        f"when it fails retargeting or the balance check, the next one of that ranking is tried: "
+                        f"every candidate on the dynamic gait first, then the slow static gait of those whose "
+                        f"dynamic plan failed. Default {RUN_CANDIDATES} (1 with --no-foot-cleanup)")
     from parco.model_zoo import add_sampling_arguments
 
     add_sampling_arguments(p.add_argument_group("sampling of the text model (parco generate's flags; --greedy needs "

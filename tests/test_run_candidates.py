@@ -57,27 +57,61 @@ def _contracts_agree(out, raw_frames: int):
     return report
 
 
-def test_run_takes_the_next_candidate_when_the_first_fails_the_check(tmp_path, pool, monkeypatch):
+def test_run_takes_the_next_candidate_on_the_dynamic_gait_before_any_static_gait(tmp_path, pool, monkeypatch):
     order = pipeline.rank_candidates(pool).order
     first, second = order
-    calls = _failing_checks(monkeypatch, lambda k: k < 2)      # candidate `first`: dynamic plan and static fallback
+    calls = _failing_checks(monkeypatch, lambda k: k == 0)     # candidate `first`'s dynamic plan
     lines = []
     res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=lines.append, candidates=2)
-    assert len(calls) == 3
+    assert len(calls) == 2                                     # no static plan of `first` in between
     assert res.candidates["used"] == second and res.candidates["order"] == [first, second]
-    assert [t["candidate"] for t in res.candidates["tried"]] == [first]
-    tried = res.candidates["tried"][0]
-    assert tried["stage"] == "check" and tried["reason"].endswith("forced by the test (2)")   # the static plan's
-    assert [s.name for s in res.stages] == ["generate", "cleanup", "retarget", "check", "retarget", "check",
-                                            "retarget", "check"]
+    assert res.candidates["tried"] == [{"candidate": first, "gait": "dynamic", "stage": "check",
+                                        "reason": "falls at t=0.50 s: forced by the test (1)"}]
+    assert [s.name for s in res.stages] == ["generate", "cleanup", "retarget", "check", "retarget", "check"]
     text = "\n".join(lines)
-    assert f"candidate {first} failed the check stage" in text and f"next      candidate {second} of 2" in text
-    assert f"candidate {second} of 2 used after {first} (check) failed" in text
+    assert f"candidate {first} failed the check stage on the dynamic gait; trying the next in the ranking" in text
+    assert f"next      candidate {second} of 2 (rank 2)" in text
+    assert f"candidate {second} of 2 (dynamic gait) used after {first} (dynamic check) failed" in text
     report = _contracts_agree(tmp_path / "r", pool[second].n_frames)
     assert report["passed"] is True
+    assert report["extra"]["retarget"]["gait_plan"] == "dynamic" and "fallback_from" not in report["extra"]["retarget"]
     assert report["extra"]["candidate"]["index"] == second
     assert [t["candidate"] for t in report["extra"]["candidate"]["failed_before"]] == [first]
     assert res.cleanup["candidate"] == second
+
+
+def test_the_static_gait_follows_every_failed_dynamic_plan_in_ranking_order(tmp_path, pool, monkeypatch):
+    order = pipeline.rank_candidates(pool).order
+    first, second = order
+    calls = _failing_checks(monkeypatch, lambda k: k < 2)      # both dynamic plans
+    lines = []
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=lines.append, candidates=2)
+    assert len(calls) == 3 and calls[2] > calls[0]             # `first` again, on the slower static plan
+    assert res.candidates["used"] == first
+    assert [(t["candidate"], t["gait"]) for t in res.candidates["tried"]] == [(first, "dynamic"), (second, "dynamic")]
+    text = "\n".join(lines)
+    assert f"candidate {second} failed the check stage on the dynamic gait; trying candidate {first} on the " \
+           "static gait" in text
+    assert f"static    candidate {first} of 2 (rank 1), {pool[first].n_frames} frames, on the static gait" in text
+    assert "static gait (fallback)" in text
+    report = _contracts_agree(tmp_path / "r", pool[first].n_frames)
+    assert report["passed"] is True
+    plan = report["extra"]["retarget"]
+    assert plan["gait_plan"] == "static"
+    assert plan["fallback_from"]["gait"] == "dynamic" and plan["fallback_from"]["reason"].endswith("test (1)")
+    assert report["extra"]["candidate"]["index"] == first
+    assert res.cleanup["candidate"] == first
+
+
+def test_a_single_sample_re_plans_on_the_static_gait_at_once(tmp_path, monkeypatch):
+    walk = _walk(1.5, 1)
+    monkeypatch.setattr(pipeline, "generate", lambda *a, **k: walk)
+    calls = _failing_checks(monkeypatch, lambda k: k == 0)
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=None, candidates=1, clean_feet=False)
+    assert len(calls) == 2 and res.candidates is None
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["passed"] is True and report["extra"]["retarget"]["gait_plan"] == "static"
+    assert report["extra"]["retarget"]["fallback_from"]["reason"].endswith("test (1)")
 
 
 def test_a_passing_first_candidate_is_the_only_one_retargeted(tmp_path, pool, monkeypatch):
@@ -98,15 +132,19 @@ def test_all_candidates_failing_is_one_line_error_and_the_out_dir_holds_the_last
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     order = pipeline.rank_candidates(pool).order
-    assert "stage 'check' failed: all 2 candidates failed" in err[0]
-    assert f"{order[0]} (check: falls at t=0.50 s)" in err[0] and f"candidate {order[1]}'s contracts" in err[0]
+    assert "stage 'check' failed: all 2 candidates failed, in the order tried: " in err[0]
+    tried = [f"{order[0]} (dynamic gait, check: falls at t=0.50 s)", f"{order[1]} (dynamic gait, check: falls",
+             f"{order[0]} (static gait, check: falls", f"{order[1]} (static gait, check: falls"]
+    at = [err[0].index(t) for t in tried]
+    assert at == sorted(at) and f"candidate {order[1]}'s contracts" in err[0]
     report = _contracts_agree(out, pool[order[1]].n_frames)
     assert report["passed"] is False and report["extra"]["candidate"]["index"] == order[1]
     assert not (out / "stream_log.jsonl").exists()
 
 
 def test_a_later_retarget_failure_leaves_no_earlier_candidates_trajectory(tmp_path, pool, monkeypatch):
-    """Candidate 1 fails the check, candidate 2 fails retargeting: no traj/report of candidate 1 stays."""
+    """Both dynamic plans fail the check, both static plans fail retargeting: no traj/report of an earlier attempt
+    stays."""
     from retarget.errors import RetargetError
 
     _failing_checks(monkeypatch, lambda k: True)
@@ -114,7 +152,7 @@ def test_a_later_retarget_failure_leaves_no_earlier_candidates_trajectory(tmp_pa
 
     def retarget(motion, *a, **k):
         n.append(motion.n_frames)
-        if len(n) > 2:                            # after the first candidate's two plans
+        if len(n) > 2:                            # after both candidates' dynamic plans
             raise RetargetError("the IK diverged: forced by the test")
         return real(motion, *a, **k)
 
