@@ -12,6 +12,11 @@ unless ``--guidance`` / ``--stop`` / ``--top-k`` / ``--temperature`` / ``--greed
 ground-truth length tercile and for the items of clips that show a held-out composition (``heldout.json``) apart
 from the rest. If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
+
+``--other DIR`` (another build of the same corpus, e.g. ``parco corpus build DIR --clips 4000 --seed 11``) adds the
+row "real (another corpus build)": that build's real test motions, each matched with its own caption, against this
+ground truth. It is what a perfect generator (the corpus's own, drawn afresh) scores on this many items, the floor
+for the generated rows; the VQ-VAE row is paired with the ground truth motion by motion and sits below that floor.
 """
 from __future__ import annotations
 
@@ -34,7 +39,8 @@ from parco.eval.threads import torch_threads
 from parco.feature_layout import layout
 from parco.model_zoo import PromptError, Sampling, add_sampling_arguments
 
-ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)")
+ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)",
+        "real (another corpus build)")
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
 
 
@@ -80,22 +86,32 @@ def heldout_clips(root) -> set[str]:
     return set(json.loads(path.read_text(encoding="utf-8")).get("test_clips", []))
 
 
-def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
-                batch: int = 32, rows=ROWS, held: set[str] = frozenset()) -> dict:
-    rng = np.random.default_rng(seed + rep)
+def draw_items(items, rng, batch: int = 32):
+    """A shuffled whole number of batches of ``items``, each with its (caption, crop) drawn: picked, captions, crops."""
     order = rng.permutation(len(items))
-    n = (len(items) // batch) * batch
-    picked = [items[i] for i in order[:n]]
+    picked = [items[i] for i in order[:(len(items) // batch) * batch]]
     draws = [it.draw(rng) for it in picked]
-    captions, crops = [d[0] for d in draws], [d[1] for d in draws]
+    return picked, [d[0] for d in draws], [d[1] for d in draws]
+
+
+def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
+                batch: int = 32, rows=ROWS, held: set[str] = frozenset(), other=None) -> dict:
+    """``other``: (test items, held-out clips) of another build of the corpus, for the last row (its own rng, so
+    the ground truth does not depend on it)."""
+    rng = np.random.default_rng(seed + rep)
+    picked, captions, crops = draw_items(items, rng, batch)
+    n = len(picked)
     texts = [c.text for c in captions]
     make = {ROWS[0]: lambda: S.RealSource()(captions, crops, picked, rng),
             ROWS[1]: lambda: vq(captions, crops, picked, rng),
             ROWS[2]: lambda: gen.generate(texts, rng),
             ROWS[3]: lambda: fixed_length_generations(gen, texts, [len(c) for c in crops], rng)}
-    motions = {name: make[name]() for name in ROWS if name in rows}
-    text_emb = np.concatenate([evaluator.embed_texts(captions[s:s + batch]) for s in range(0, n, batch)])
-    emb = lambda ms: np.concatenate([P.embed_raw(evaluator, ms[s:s + batch]) for s in range(0, n, batch)])  # noqa: E731
+    motions = {name: make[name]() for name in ROWS[:4] if name in rows}
+    embed_texts = lambda cs: np.concatenate([evaluator.embed_texts(cs[s:s + batch])  # noqa: E731
+                                             for s in range(0, len(cs), batch)])
+    emb = lambda ms: np.concatenate([P.embed_raw(evaluator, ms[s:s + batch])  # noqa: E731
+                                     for s in range(0, len(ms), batch)])
+    text_emb = embed_texts(captions)
     gt, gt_stats = emb(crops), pooled(crops)
     gt_frames = np.array([len(c) for c in crops], float)
     edges = np.quantile(gt_frames, [1 / 3, 2 / 3])
@@ -106,27 +122,39 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std(),
                             "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist(),
                             "heldout_items": int(novel.sum())}}
-    for name, ms in motions.items():
+    # per row: its motions, the text embeddings they are matched with, their length terciles and held-out mask
+    per_row = {name: (ms, text_emb, third, novel) for name, ms in motions.items()}
+    if other is not None and ROWS[4] in rows:
+        # an independent real draw of the same generator: what a perfect text-to-motion model would score here
+        o_items, o_held = other
+        o_picked, o_captions, o_crops = (x[:n] for x in draw_items(o_items, np.random.default_rng([seed + rep, 1]),
+                                                                   batch))   # at most as many items as the others
+        o_frames = np.array([len(c) for c in o_crops], float)
+        per_row[ROWS[4]] = (o_crops, embed_texts(o_captions), np.digitize(o_frames, edges, right=True),
+                          np.array([it.name.split("#")[0] in o_held for it in o_picked]))
+    for name, (ms, t_emb, e_third, e_novel) in per_row.items():
         e = emb(ms)
         mean_term, cov_term = M.fid_terms(gt, e)
         frames = np.array([min(len(m), MAX_MOTION_LEN) for m in ms], float)
+        paired = name != ROWS[4]       # one motion per ground-truth item, in its order
         out[name] = {"fid": mean_term + cov_term, "mean_term": mean_term, "cov_term": cov_term,
-                     "top1": float(M.r_precision(text_emb, e)[0]), "mm_dist": M.matching_score(text_emb, e),
-                     "frames_mean": frames.mean(), "frames_std": frames.std(),
-                     "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1]) if frames.std() > 0 else None,
+                     "top1": float(M.r_precision(t_emb, e)[0]), "mm_dist": M.matching_score(t_emb, e),
+                     "items": len(ms), "frames_mean": frames.mean(), "frames_std": frames.std(),
+                     "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1])
+                     if paired and frames.std() > 0 else None,
                      "features": feature_gaps(gt_stats, ms, gen.dataset),
-                     "fid_by_length": [M.fid(gt[third == k], e[third == k]) for k in range(3)]}
-        if 2 <= novel.sum() <= len(novel) - 2:
-            out[name]["fid_heldout"] = [M.fid(gt[novel], e[novel]), M.fid(gt[~novel], e[~novel])]
+                     "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)]}
+        if 2 <= novel.sum() <= len(novel) - 2 and 2 <= e_novel.sum() <= len(e_novel) - 2:
+            out[name]["fid_heldout"] = [M.fid(gt[novel], e[e_novel]), M.fid(gt[~novel], e[~e_novel])]
     return out
 
 
 def run(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, replications: int = 2,
-        seed: int = 0, rows=ROWS, held: set[str] = frozenset()) -> list[dict]:
+        seed: int = 0, rows=ROWS, held: set[str] = frozenset(), other=None) -> list[dict]:
     reps = []
     for r in range(replications):
         t0 = time.time()
-        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held))
+        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held, other=other))
         print(f"replication {r + 1}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     return reps
 
@@ -176,14 +204,25 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     add_sampling_arguments(ap)          # the generated rows' sampling, parco generate's flags and defaults
     ap.add_argument("--rows", default="real,vq,gen,gen-gt",
-                    help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length)")
+                    help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length), other "
+                         "(needs --other)")
+    ap.add_argument("--other", default=None, metavar="DIR",
+                    help="another build of the same corpus (another --seed): its real test motions, matched with "
+                         "their own captions, are the row 'real (another corpus build)', the score of a perfect "
+                         "generator on this many items; adds that row")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("-o", "--output", default=None, help="write the per-replication numbers as JSON")
     a = ap.parse_args(argv)
-    keys = dict(zip(("real", "vq", "gen", "gen-gt"), ROWS))
+    keys = dict(zip(("real", "vq", "gen", "gen-gt", "other"), ROWS))
     if not a.rows or any(r not in keys for r in a.rows.split(",")):
         ap.error(f"--rows is {a.rows!r}; expected a comma list of {', '.join(keys)}")
     rows = tuple(keys[r] for r in a.rows.split(","))
+    if a.other:
+        rows = rows if ROWS[4] in rows else rows + (ROWS[4],)
+        if not (Path(a.other) / "test.txt").is_file():
+            ap.error(f"--other {a.other}: no test.txt there; expected a corpus directory (parco corpus build)")
+    elif ROWS[4] in rows:
+        ap.error("--rows names other, which needs --other DIR (another build of the corpus)")
     try:
         how = Sampling.from_args(a)
     except PromptError as exc:         # one line naming the flag
@@ -195,9 +234,10 @@ def main(argv=None) -> int:
         vq = S.VQReconSource(bundle)
         gen = S.CheckpointGenerator(bundle, sampling=how, official=False)   # what parco run samples with
         held = heldout_clips(a.dataset)
+        other = (load_test_items(a.other, "test"), heldout_clips(a.other)) if a.other else None
         print(f"{a.checkpoint}: sampling {gen.sampling.label() or 'official'}; "
               f"{len(items)} test items; evaluator {evaluator.name}; {a.replications} replications", flush=True)
-        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held)
+        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held, other)
     print(table(reps))
     if a.output:
         with open(a.output, "w") as f:

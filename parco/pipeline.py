@@ -62,7 +62,7 @@ class RunResult:
     files: dict[str, Path] = field(default_factory=dict)
     cleanup: dict | None = None      # the foot cleanup's report (``CleanupReport.to_dict``), when it ran
     # which candidate was used and which were tried before it: ``{"used", "of", "order", "tried"}``,
-    # ``tried`` = [{"candidate", "stage", "reason"}] in ranking order (None with a single sample)
+    # ``tried`` = [{"candidate", "gait", "stage", "reason"}] in the order tried (None with a single sample)
     candidates: dict | None = None
 
     @property

@@ -90,9 +90,15 @@ def _model_source(world):
     assert rep.summary()["mmodality"].n == 1 and np.isfinite(rep.summary()["fid"].mean)
 
 
+def ev_embed(ev, motions, batch=32):
+    from parco.eval.protocol import embed_raw
+
+    return np.concatenate([embed_raw(ev, motions[s:s + batch]) for s in range(0, len(motions), batch)])
+
+
 def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     """benchmarks/fid_breakdown.py's run: its terms add up to its FIDs, the fixed-length row has the ground-truth
-    crops' lengths, the table prints every row."""
+    crops' lengths, another build's row is that build's own motions, the table prints every row."""
     import importlib.util
     from pathlib import Path
 
@@ -110,9 +116,16 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
                                    np.load(root / "Std.npy"), steps=3, batch=16, hidden=16, emb_dim=16, word_dim=8)
     items = load_test_items(root, "test")
     held = {it.name.split("#")[0] for it in items[::3]}           # a third of the clips "show a held-out composition"
+    other = items[::-1] + items[:40]                                # "another build": more items than the test split
     reps = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
-                     replications=1, held=held)
+                     replications=1, held=held, other=(other, held))
     rep = reps[0]
+    assert set(rep) == {"ground truth", *bench.ROWS}
+    built = rep["real (another corpus build)"]
+    assert built["items"] == rep["real (second draw)"]["items"] and built["frames_corr_gt"] is None
+    assert built["fid"] == pytest.approx(bench.M.fid(*(ev_embed(ev, c) for c in (
+        bench.draw_items(items, np.random.default_rng(0))[2],
+        bench.draw_items(other, np.random.default_rng([0, 1]))[2][:built["items"]]))), rel=1e-6)
     assert 0 < rep["ground truth"]["heldout_items"] < len(items)
     assert all(len(rep[name]["fid_heldout"]) == 2 and min(rep[name]["fid_heldout"]) >= 0 for name in bench.ROWS)
     assert bench.heldout_clips(root) == set()                       # no heldout.json: no split
