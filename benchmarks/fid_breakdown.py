@@ -13,10 +13,12 @@ ground-truth length tercile and for the items of clips that show a held-out comp
 from the rest. If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 
-``--other DIR`` (another build of the same corpus, e.g. ``parco corpus build DIR --clips 4000 --seed 11``) adds the
-row "real (another corpus build)": that build's real test motions, each matched with its own caption, against this
-ground truth. It is what a perfect generator (the corpus's own, drawn afresh) scores on this many items, the floor
-for the generated rows; the VQ-VAE row is paired with the ground truth motion by motion and sits below that floor.
+``--other DIR`` adds the row "real (another corpus build)": real test motions of another build against this ground
+truth, as many items as the others at most. Another seed (``parco corpus build DIR --clips 4000 --seed 11``): that
+build's own items and captions, an independent real draw. A redraw of this corpus (the same ``--seed`` and
+``--clips`` with ``--redraw 1``): the same items with the same captions (those drawn for the ground truth), their
+motion drawn again by the corpus's generator; that is what a perfect text-to-motion model scores here, the floor for
+the generated rows. The VQ-VAE row is paired with the ground truth motion by motion and sits below any such floor.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from parco.eval import metrics as M
 from parco.eval import protocol as P
 from parco.eval import sources as S
 from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
-from parco.eval.testset import MAX_MOTION_LEN, load_test_items
+from parco.eval.testset import MAX_MOTION_LEN, crop_motion, load_test_items
 from parco.eval.threads import torch_threads
 from parco.feature_layout import layout
 from parco.model_zoo import PromptError, Sampling, add_sampling_arguments
@@ -94,6 +96,14 @@ def draw_items(items, rng, batch: int = 32):
     return picked, [d[0] for d in draws], [d[1] for d in draws]
 
 
+def same_items(items, other_items) -> dict:
+    """``{name: other item}`` for the items of ``items`` that ``other_items`` holds under the same name with the same
+    caption texts (a ``--redraw`` build of the same corpus), empty for an unrelated build."""
+    by_name = {it.name: it for it in other_items}
+    return {it.name: by_name[it.name] for it in items if it.name in by_name
+            and [c.text for c in by_name[it.name].captions] == [c.text for c in it.captions]}
+
+
 def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
                 batch: int = 32, rows=ROWS, held: set[str] = frozenset(), other=None) -> dict:
     """``other``: (test items, held-out clips) of another build of the corpus, for the last row (its own rng, so
@@ -127,8 +137,15 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     if other is not None and ROWS[4] in rows:
         # an independent real draw of the same generator: what a perfect text-to-motion model would score here
         o_items, o_held = other
-        o_picked, o_captions, o_crops = (x[:n] for x in draw_items(o_items, np.random.default_rng([seed + rep, 1]),
-                                                                   batch))   # at most as many items as the others
+        o_rng = np.random.default_rng([seed + rep, 1])
+        twins = same_items(picked, o_items)
+        if len(twins) >= 0.9 * n:   # a redraw of this corpus (``--redraw``): the same items and captions, new motion
+            keep = (len(twins) // batch) * batch
+            o_picked = [twins[it.name] for it in picked if it.name in twins][:keep]
+            o_captions = [c for it, c in zip(picked, captions) if it.name in twins][:keep]
+            o_crops = [crop_motion(it.motion, o_rng) for it in o_picked]
+        else:                       # another build: its own items, as many as the others at most
+            o_picked, o_captions, o_crops = (x[:n] for x in draw_items(o_items, o_rng, batch))
         o_frames = np.array([len(c) for c in o_crops], float)
         per_row[ROWS[4]] = (o_crops, embed_texts(o_captions), np.digitize(o_frames, edges, right=True),
                           np.array([it.name.split("#")[0] in o_held for it in o_picked]))
@@ -207,9 +224,9 @@ def main(argv=None) -> int:
                     help="comma list of real, vq, gen (the model's length), gen-gt (ground-truth length), other "
                          "(needs --other)")
     ap.add_argument("--other", default=None, metavar="DIR",
-                    help="another build of the same corpus (another --seed): its real test motions, matched with "
-                         "their own captions, are the row 'real (another corpus build)', the score of a perfect "
-                         "generator on this many items; adds that row")
+                    help="another build of the corpus (another --seed, or this one with --redraw K: the same captions, "
+                         "the motion drawn again): its real test motions are the row 'real (another corpus build)', "
+                         "the score of a perfect generator on this many items; adds that row")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("-o", "--output", default=None, help="write the per-replication numbers as JSON")
     a = ap.parse_args(argv)

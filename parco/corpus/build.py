@@ -30,7 +30,7 @@ import numpy as np
 
 from parco.corpus import checks, text
 from parco.corpus.render import FPS, Rendered, render
-from parco.corpus.spec import ClipSpec, heldout_document, sample_clip
+from parco.corpus.spec import ClipSpec, heldout_document, redrawn, sample_clip
 from parco.errors import ParcoError
 
 MIN_FRAMES = 41   # joints; features get >= 40 frames (the official text-motion filter)
@@ -49,6 +49,10 @@ class CorpusConfig:
     val_fraction: float = 0.05
     test_fraction: float = 0.15  # of the remaining bases (HumanML3D: about 80/5/15)
     features: bool = True
+    # k > 0: the same clips, splits and caption texts with the motion drawn again (every action's parameters and
+    # window from the stream [seed, base, 2, k], keeping what the captions say; ``spec.redrawn``): a second real
+    # draw of motion for the same texts; 0: the corpus as drawn
+    redraw: int = 0
 
 
 @dataclass
@@ -99,6 +103,17 @@ def _fit_length(spec: ClipSpec) -> tuple[ClipSpec, Rendered]:
     return spec, r
 
 
+def _redraw(spec: ClipSpec, r: Rendered, rng, tries: int = 20) -> tuple[ClipSpec, Rendered]:
+    """``spec`` with its motion drawn again (``redrawn``) until it renders with as many segments (a longer draw may
+    lose its last one to MAX_FRAMES, and its caption with it); ``spec`` itself when no draw of ``tries`` does."""
+    words = [c for c, _, _ in text.captions(spec, r.segments)]
+    for _ in range(tries):
+        new, rn = _fit_length(redrawn(spec, rng, text.template_key))
+        if len(new.segments) == len(spec.segments) and [c for c, _, _ in text.captions(new, rn.segments)] == words:
+            return new, rn
+    return spec, r
+
+
 def _split_of(cfg: CorpusConfig, base: int, spec: ClipSpec) -> str:
     if spec.heldout_pairs():
         return "test"
@@ -111,6 +126,8 @@ def make_base(cfg: CorpusConfig, base: int, with_mirror: bool = True) -> list[Cl
     rng = np.random.default_rng([cfg.seed, base])
     spec, r = _fit_length(sample_clip(rng, heldout_rate=cfg.heldout_rate))
     split = _split_of(cfg, base, spec)
+    if cfg.redraw:
+        spec, r = _redraw(spec, r, np.random.default_rng([cfg.seed, base, 2, cfg.redraw]))
     name = f"{base:06d}"
     out = [Clip(name, split, spec, r, text.captions(spec, r.segments))]
     if with_mirror:
@@ -175,6 +192,8 @@ def build_corpus(out_dir, cfg: CorpusConfig, *, jobs: int | None = None, log=pri
     """Write the corpus (see module docstring); returns the manifest."""
     if cfg.clips < 1:
         raise CorpusError(f"--clips must be >= 1, got {cfg.clips}")
+    if cfg.redraw < 0:
+        raise CorpusError(f"--redraw must be >= 0 (0 = the corpus as drawn, K > 0 = the K-th redraw), got {cfg.redraw}")
     root = Path(out_dir)
     if (root / "corpus.json").exists() or (root / "new_joints").exists():
         raise CorpusError(f"{root}: already holds a corpus; choose an empty or new folder")

@@ -18,6 +18,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     b.add_argument("--heldout-rate", type=float, default=0.08,
                    help="share of clips forced to show a held-out composition (test split only)")
     b.add_argument("--no-features", action="store_true", help="write joints, texts and labels only")
+    b.add_argument("--redraw", type=int, default=0, metavar="K",
+                   help="K > 0: the clips, splits and captions of --seed with their motion drawn again (K-th draw; "
+                        "what each caption says kept): a second real draw for the same texts (default 0: off)")
     e = sub.add_parser("extend", help="BASE's corpus with EXTRA's train clips added to its train split "
                                       "(val, test, Mean/Std and held-out list stay BASE's)")
     e.add_argument("base")
@@ -35,7 +38,7 @@ def main(args) -> int:
     if args.action == "build":
         from parco.corpus.build import CorpusConfig, build_corpus
         cfg = CorpusConfig(clips=args.clips, seed=args.seed, heldout_rate=args.heldout_rate,
-                           features=not args.no_features)
+                           features=not args.no_features, redraw=args.redraw)
         build_corpus(args.out_dir, cfg, jobs=args.jobs)
         return 0
     if args.action == "extend":

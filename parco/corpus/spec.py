@@ -296,6 +296,27 @@ def sample_clip(rng, *, heldout_rate: float = 0.08) -> ClipSpec:
     return ClipSpec(tuple(segs), text_seed=int(rng.integers(2**31)))
 
 
+def redrawn(spec: ClipSpec, rng, key) -> ClipSpec:
+    """The same clip with every action's parameters and timing window drawn afresh from ``rng``, keeping each action's
+    family, side and ``key`` (what its caption says of it: ``parco.corpus.text.template_key``, e.g. slow / twice /
+    around); an action whose key 200 draws miss keeps its parameters.  Structure and ``text_seed`` are unchanged."""
+    def again(act: Act | None, draw) -> Act | None:
+        if act is None:
+            return None
+        for _ in range(200):
+            new = replace(draw(act), side=act.side)
+            if key(new) == key(act):
+                return new
+        return act
+
+    segs = tuple(Segment(again(seg.root, lambda a: _root_act(rng, a.name)),
+                         again(seg.leg, lambda a: _leg_act(rng, a.name)),
+                         again(seg.backbone, lambda a: _backbone_act(rng, a.name)),
+                         tuple(again(a, lambda a: _arm_act(rng, a.name, a.side)) for a in seg.arms))
+                 for seg in spec.segments)
+    return ClipSpec(segs, spec.text_seed, spec.mirrored_from)
+
+
 def heldout_document() -> dict:
     """The held-out composition list as written to ``heldout.json``."""
     return {

@@ -125,6 +125,55 @@ def test_build_is_deterministic_and_independent_of_workers(tmp_path):
     assert not (c / "Mean.npy").exists()
 
 
+def test_redraw_keeps_clips_splits_and_captions_and_draws_the_motion_again(corpus, tmp_path):
+    """--redraw K: the same names, splits, caption texts, held-out list and per-part actions as the build it redraws,
+    other motion (a second real draw for the same texts); deterministic in K, another K another draw."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    build_corpus(a, CorpusConfig(clips=40, seed=7, heldout_rate=0.3, redraw=1), jobs=1, log=lambda *_: None)
+    build_corpus(b, CorpusConfig(clips=40, seed=7, heldout_rate=0.3, redraw=2), jobs=1, log=lambda *_: None)
+    for f in ("all.txt", "train.txt", "val.txt", "test.txt"):
+        assert (a / f).read_text() == (corpus / f).read_text()
+    held = json.loads((corpus / "heldout.json").read_text())
+    assert json.loads((a / "heldout.json").read_text()) == held and held["test_clips"]
+    moved = 0
+    for name in _names(corpus):
+        texts = [[c.caption for c in read_texts(root / "texts" / f"{name}.txt")] for root in (corpus, a)]
+        assert texts[0] == texts[1] and texts[0]
+        labels = [json.loads((root / "labels" / f"{name}.json").read_text()) for root in (corpus, a)]
+        assert [s["actions"] for s in labels[0]["segments"]] == [s["actions"] for s in labels[1]["segments"]]
+        assert {p: [x["action"] for x in v] for p, v in labels[0]["parts"].items()} == \
+               {p: [x["action"] for x in v] for p, v in labels[1]["parts"].items()}
+        joints = [np.load(root / "new_joints" / f"{name}.npy") for root in (corpus, a, b)]
+        moved += joints[0].shape != joints[1].shape or not np.allclose(joints[0], joints[1])
+        assert joints[1].shape != joints[2].shape or not np.allclose(joints[1], joints[2])
+        assert len(np.load(a / "new_joint_vecs" / f"{name}.npy")) == len(joints[1]) - 1
+    assert moved == 40
+    again = tmp_path / "again"
+    build_corpus(again, CorpusConfig(clips=4, seed=7, heldout_rate=0.3, redraw=1), jobs=1, log=lambda *_: None)
+    assert (again / "new_joints" / "000001.npy").read_bytes() == (a / "new_joints" / "000001.npy").read_bytes()
+
+
+def test_redrawn_spec_keeps_family_side_and_what_the_caption_says():
+    from parco.corpus.spec import redrawn, sample_clip
+    from parco.corpus.text import template_key
+
+    rng, changed = np.random.default_rng(0), 0
+    for _ in range(200):
+        spec = sample_clip(rng, heldout_rate=0.3)
+        new = redrawn(spec, rng, template_key)
+        assert new.text_seed == spec.text_seed and len(new.segments) == len(spec.segments)
+        for s0, s1 in zip(spec.segments, new.segments):
+            acts = [(x, y) for x, y in zip((s0.root, s0.leg, s0.backbone, *s0.arms), (s1.root, s1.leg, s1.backbone,
+                                                                                      *s1.arms))]
+            assert len(s0.arms) == len(s1.arms)
+            for x, y in acts:
+                assert (x is None) == (y is None)
+                if x is not None:
+                    assert (y.name, y.side, template_key(y)) == (x.name, x.side, template_key(x))
+                    changed += y.params != x.params
+    assert changed > 500
+
+
 def test_cli_stats_and_errors(corpus, tmp_path, capsys):
     assert cli_main(["corpus", "stats", str(corpus)]) == 0
     out = capsys.readouterr().out
@@ -137,6 +186,8 @@ def test_cli_stats_and_errors(corpus, tmp_path, capsys):
     assert "already holds a corpus" in capsys.readouterr().err
     assert cli_main(["corpus", "stats", str(tmp_path / "nothing")]) == 2
     assert cli_main(["corpus", "build", str(tmp_path / "x"), "--clips", "0"]) == 2
+    assert cli_main(["corpus", "build", str(tmp_path / "y"), "--clips", "2", "--redraw", "-1"]) == 2
+    assert "--redraw must be >= 0" in capsys.readouterr().err and not (tmp_path / "y").exists()
 
 
 @pytest.mark.needs_data

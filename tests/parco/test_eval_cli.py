@@ -116,9 +116,12 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
                                    np.load(root / "Std.npy"), steps=3, batch=16, hidden=16, emb_dim=16, word_dim=8)
     items = load_test_items(root, "test")
     held = {it.name.split("#")[0] for it in items[::3]}           # a third of the clips "show a held-out composition"
-    other = items[::-1] + items[:40]                                # "another build": more items than the test split
+    from parco.eval.testset import TestItem, crop_motion
+
+    # "another build": more items than the test split, other names
+    other = [TestItem(f"x{k}", it.motion, it.captions) for k, it in enumerate(items[::-1] + items[:40])]
     reps = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
-                     replications=1, held=held, other=(other, held))
+                     replications=1, held=held, other=(other, {o.name for o in other[::3]}))
     rep = reps[0]
     assert set(rep) == {"ground truth", *bench.ROWS}
     built = rep["real (another corpus build)"]
@@ -147,6 +150,17 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     assert gaps["root_rot_vel"] == same["root_rot_vel"] and gaps["ric"]["shift"] > 0.5
     assert gaps["vel"]["rough_ratio"] == pytest.approx(0.1 / np.sqrt(2), rel=0.05)   # real steps: std √2
     assert all(name in bench.table(reps) for name in bench.ROWS) and "held-out composition" in bench.table(reps)
+    # a redraw of the same corpus (same names and captions, other motion): the ground truth's items and captions
+    twins = [TestItem(it.name, it.motion[::-1].copy(), it.captions) for it in items]
+    assert bench.same_items(items, twins).keys() == {it.name for it in items} and not bench.same_items(items, other)
+    rep = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
+                    replications=1, rows=(bench.ROWS[0], bench.ROWS[4]), other=(twins, set()))[0]
+    rng = np.random.default_rng(0)
+    picked, captions, crops = bench.draw_items(items, rng)
+    o_rng, by_name = np.random.default_rng([0, 1]), {t.name: t for t in twins}
+    mirrored = [crop_motion(by_name[it.name].motion, o_rng) for it in picked]
+    assert rep["real (another corpus build)"]["fid"] == pytest.approx(bench.M.fid(ev_embed(ev, crops),
+                                                                                   ev_embed(ev, mirrored)), rel=1e-6)
 
 
 def test_bad_evaluator_spec_is_one_line_error(world, capsys):
