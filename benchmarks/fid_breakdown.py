@@ -135,7 +135,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     # per row: its motions, the text embeddings they are matched with, their length terciles and held-out mask
     per_row = {name: (ms, text_emb, third, novel) for name, ms in motions.items()}
     if other is not None and ROWS[4] in rows:
-        # an independent real draw of the same generator: what a perfect text-to-motion model would score here
+        # real motion of another build: a redraw's (the same captions) is what a perfect text-to-motion model
+        # scores here, another seed's an independent real draw with its own caption mix
         o_items, o_held = other
         o_rng = np.random.default_rng([seed + rep, 1])
         twins = same_items(picked, o_items)

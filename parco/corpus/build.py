@@ -13,9 +13,10 @@
 
 Clip ``k`` of base ``b = k // 2`` is drawn from ``default_rng([seed, b])``: even clips are
 ``NNNNNN``, odd ones its left/right mirror ``MNNNNNN`` (same split). Deterministic for a
-seed, independent of the number of worker processes. Note: unlike HumanML3D, whose
-``new_joints`` are decoded from the features (T frames), ``new_joints`` here are the
-generator's output, one frame longer than the features computed from them.
+seed, independent of the number of worker processes. ``redraw=K`` (``--redraw K``) keeps every clip's spec, split
+and captions and draws its motion again from ``default_rng([seed, b, 2, K])`` (``spec.redrawn``). Note: unlike
+HumanML3D, whose ``new_joints`` are decoded from the features (T frames), ``new_joints`` here are the generator's
+output, one frame longer than the features computed from them.
 """
 from __future__ import annotations
 
@@ -104,8 +105,9 @@ def _fit_length(spec: ClipSpec) -> tuple[ClipSpec, Rendered]:
 
 
 def _redraw(spec: ClipSpec, r: Rendered, rng, tries: int = 20) -> tuple[ClipSpec, Rendered]:
-    """``spec`` with its motion drawn again (``redrawn``) until it renders with as many segments (a longer draw may
-    lose its last one to MAX_FRAMES, and its caption with it); ``spec`` itself when no draw of ``tries`` does."""
+    """``spec`` with its motion drawn again (``redrawn``) until it renders with as many segments and the same caption
+    texts (a longer draw may lose its last segment to MAX_FRAMES, and its caption with it); ``spec`` itself when no
+    draw of ``tries`` does."""
     words = [c for c, _, _ in text.captions(spec, r.segments)]
     for _ in range(tries):
         new, rn = _fit_length(redrawn(spec, rng, text.template_key))
