@@ -88,6 +88,19 @@ def heldout_clips(root) -> set[str]:
     return set(json.loads(path.read_text(encoding="utf-8")).get("test_clips", []))
 
 
+def phase_counts(root, items) -> dict[str, int]:
+    """``{item name: phases}``: the segments ("then" clauses) of a whole-clip item's ``labels/NAME.json``, 1 for a
+    time-ranged item (one segment); empty without labels (not a corpus build)."""
+    out = {}
+    for it in items:
+        clip, _, line = it.name.partition("#")
+        path = Path(root) / "labels" / f"{clip}.json"
+        if not path.is_file():
+            return {}
+        out[it.name] = 1 if line else len(json.loads(path.read_text(encoding="utf-8"))["segments"])
+    return out
+
+
 def draw_items(items, rng, batch: int = 32):
     """A shuffled whole number of batches of ``items``, each with its (caption, crop) drawn: picked, captions, crops."""
     order = rng.permutation(len(items))
@@ -105,9 +118,9 @@ def same_items(items, other_items) -> dict:
 
 
 def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
-                batch: int = 32, rows=ROWS, held: set[str] = frozenset(), other=None) -> dict:
-    """``other``: (test items, held-out clips) of another build of the corpus, for the last row (its own rng, so
-    the ground truth does not depend on it)."""
+                batch: int = 32, rows=ROWS, held: set[str] = frozenset(), other=None, phases=None) -> dict:
+    """``other``: (test items, held-out clips, phase counts) of another build of the corpus, for the last row (its own
+    rng, so the ground truth does not depend on it); ``phases``: ``phase_counts`` of ``items`` (FID per count)."""
     rng = np.random.default_rng(seed + rep)
     picked, captions, crops = draw_items(items, rng, batch)
     n = len(picked)
@@ -129,15 +142,18 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     # items of a clip that shows a held-out composition (its time-ranged segments included, which may show one
     # phase of it only): compositions the model never saw in training
     novel = np.array([it.name.split("#")[0] in held for it in picked])
+    count = lambda its, ph: np.array([(ph or {}).get(it.name, 0) for it in its])  # noqa: E731
+    n_phases = count(picked, phases)
     out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std(),
                             "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist(),
-                            "heldout_items": int(novel.sum())}}
-    # per row: its motions, the text embeddings they are matched with, their length terciles and held-out mask
-    per_row = {name: (ms, text_emb, third, novel) for name, ms in motions.items()}
+                            "heldout_items": int(novel.sum()),
+                            "phase_items": [int((n_phases == k).sum()) for k in (1, 2, 3)]}}
+    # per row: its motions, the text embeddings they are matched with, length terciles, held-out mask, phase counts
+    per_row = {name: (ms, text_emb, third, novel, n_phases) for name, ms in motions.items()}
     if other is not None and ROWS[4] in rows:
         # real motion of another build: a redraw's (the same captions) is what a perfect text-to-motion model
         # scores here, another seed's an independent real draw with its own caption mix
-        o_items, o_held = other
+        o_items, o_held, o_phases = other
         o_rng = np.random.default_rng([seed + rep, 1])
         twins = same_items(picked, o_items)
         if len(twins) >= 0.9 * n:   # a redraw of this corpus (``--redraw``): the same items and captions, new motion
@@ -149,8 +165,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
             o_picked, o_captions, o_crops = (x[:n] for x in draw_items(o_items, o_rng, batch))
         o_frames = np.array([len(c) for c in o_crops], float)
         per_row[ROWS[4]] = (o_crops, embed_texts(o_captions), np.digitize(o_frames, edges, right=True),
-                          np.array([it.name.split("#")[0] in o_held for it in o_picked]))
-    for name, (ms, t_emb, e_third, e_novel) in per_row.items():
+                            np.array([it.name.split("#")[0] in o_held for it in o_picked]), count(o_picked, o_phases))
+    for name, (ms, t_emb, e_third, e_novel, e_phases) in per_row.items():
         e = emb(ms)
         mean_term, cov_term = M.fid_terms(gt, e)
         frames = np.array([min(len(m), MAX_MOTION_LEN) for m in ms], float)
@@ -164,15 +180,17 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)]}
         if 2 <= novel.sum() <= len(novel) - 2 and 2 <= e_novel.sum() <= len(e_novel) - 2:
             out[name]["fid_heldout"] = [M.fid(gt[novel], e[e_novel]), M.fid(gt[~novel], e[~e_novel])]
+        if all(min((n_phases == k).sum(), (e_phases == k).sum()) >= 2 for k in (1, 2, 3)):
+            out[name]["fid_by_phases"] = [M.fid(gt[n_phases == k], e[e_phases == k]) for k in (1, 2, 3)]
     return out
 
 
 def run(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, replications: int = 2,
-        seed: int = 0, rows=ROWS, held: set[str] = frozenset(), other=None) -> list[dict]:
+        seed: int = 0, rows=ROWS, held: set[str] = frozenset(), other=None, phases=None) -> list[dict]:
     reps = []
     for r in range(replications):
         t0 = time.time()
-        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held, other=other))
+        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held, other=other, phases=phases))
         print(f"replication {r + 1}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     return reps
 
@@ -201,6 +219,13 @@ def table(reps: list[dict]) -> str:
         for name in (r for r in ROWS if r in reps[0]):
             v = np.mean([x[name]["fid_heldout"] for x in reps], axis=0)
             lines.append(f"{name:34s} {v[0]:8.4f} {v[1]:8.4f}")
+    if all("fid_by_phases" in x[name] for x in reps for name in ROWS if name in x):
+        sizes = np.mean([x["ground truth"]["phase_items"] for x in reps], axis=0)
+        lines += ["", "FID by the item's number of phases, 1 / 2 / 3 (about " + " / ".join(f"{k:.0f}" for k in sizes)
+                  + " items)"]
+        for name in (r for r in ROWS if r in reps[0]):
+            v = np.mean([x[name]["fid_by_phases"] for x in reps], axis=0)
+            lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))
     lines += ["", "raw features against the ground-truth crops, per group: mean shift (in real stds) / std ratio / "
               "frame-to-frame-change std ratio"]
     lines.append(f"{'row':34s} " + " ".join(f"{g:>17s}" for g in GROUPS))
@@ -252,10 +277,11 @@ def main(argv=None) -> int:
         vq = S.VQReconSource(bundle)
         gen = S.CheckpointGenerator(bundle, sampling=how, official=False)   # what parco run samples with
         held = heldout_clips(a.dataset)
-        other = (load_test_items(a.other, "test"), heldout_clips(a.other)) if a.other else None
+        o_items = load_test_items(a.other, "test") if a.other else None
+        other = (o_items, heldout_clips(a.other), phase_counts(a.other, o_items)) if a.other else None
         print(f"{a.checkpoint}: sampling {gen.sampling.label() or 'official'}; "
               f"{len(items)} test items; evaluator {evaluator.name}; {a.replications} replications", flush=True)
-        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held, other)
+        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held, other, phase_counts(a.dataset, items))
     print(table(reps))
     if a.output:
         with open(a.output, "w") as f:

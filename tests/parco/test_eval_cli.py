@@ -121,7 +121,8 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     # "another build": more items than the test split, other names
     other = [TestItem(f"x{k}", it.motion, it.captions) for k, it in enumerate(items[::-1] + items[:40])]
     reps = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
-                     replications=1, held=held, other=(other, {o.name for o in other[::3]}))
+                     replications=1, held=held, other=(other, {o.name for o in other[::3]}, {}),
+                     phases={it.name: 1 + k % 3 for k, it in enumerate(items)})
     rep = reps[0]
     assert set(rep) == {"ground truth", *bench.ROWS}
     built = rep["real (another corpus build)"]
@@ -150,17 +151,44 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     assert gaps["root_rot_vel"] == same["root_rot_vel"] and gaps["ric"]["shift"] > 0.5
     assert gaps["vel"]["rough_ratio"] == pytest.approx(0.1 / np.sqrt(2), rel=0.05)   # real steps: std √2
     assert all(name in bench.table(reps) for name in bench.ROWS) and "held-out composition" in bench.table(reps)
+    assert len(rep["VQ-VAE reconstruction"]["fid_by_phases"]) == 3 and "fid_by_phases" not in built  # other: none
+    assert sum(rep["ground truth"]["phase_items"]) == rep["VQ-VAE reconstruction"]["items"]
+    assert "number of phases" not in bench.table(reps)    # printed only when every row has them
     # a redraw of the same corpus (same names and captions, other motion): the ground truth's items and captions
     twins = [TestItem(it.name, it.motion[::-1].copy(), it.captions) for it in items]
     assert bench.same_items(items, twins).keys() == {it.name for it in items} and not bench.same_items(items, other)
     rep = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
-                    replications=1, rows=(bench.ROWS[0], bench.ROWS[4]), other=(twins, set()))[0]
+                    replications=1, rows=(bench.ROWS[0], bench.ROWS[4]), other=(twins, set(), {}))[0]
     rng = np.random.default_rng(0)
     picked, captions, crops = bench.draw_items(items, rng)
     o_rng, by_name = np.random.default_rng([0, 1]), {t.name: t for t in twins}
     mirrored = [crop_motion(by_name[it.name].motion, o_rng) for it in picked]
     assert rep["real (another corpus build)"]["fid"] == pytest.approx(bench.M.fid(ev_embed(ev, crops),
                                                                                    ev_embed(ev, mirrored)), rel=1e-6)
+
+
+def test_fid_breakdown_phase_counts_come_from_the_corpus_labels(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from parco.corpus.build import CorpusConfig, build_corpus
+    from parco.eval.testset import load_test_items
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "fid_breakdown.py"
+    spec = importlib.util.spec_from_file_location("fid_breakdown", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    root = tmp_path / "c"
+    build_corpus(root, CorpusConfig(clips=24, seed=7), jobs=1, log=lambda *_: None)
+    items = load_test_items(root, "train")
+    phases = bench.phase_counts(root, items)
+    assert set(phases) == {it.name for it in items}
+    for it in items:
+        clip, _, line = it.name.partition("#")
+        segments = len(json.loads((root / "labels" / f"{clip}.json").read_text())["segments"])
+        assert phases[it.name] == (1 if line else segments) and 1 <= phases[it.name] <= 3
+    assert any("#" in it.name for it in items) and max(phases.values()) > 1
+    assert bench.phase_counts(tmp_path, items) == {}                # no labels: no phase split
 
 
 def test_bad_evaluator_spec_is_one_line_error(world, capsys):
