@@ -9,8 +9,9 @@ draws every (caption, crop) first from its seed, so the ground truth is the same
 flags are given (after the first pool it is not ``parco eval``'s, which interleaves draws and sampling).
 Generated rows sample with the checkpoint's recommended guidance, stop rule and top-k (what ``parco run`` uses)
 unless ``--guidance`` / ``--stop`` / ``--top-k`` / ``--temperature`` / ``--greedy`` say otherwise. FID is also given per
-ground-truth length tercile and for the items of clips that show a held-out composition (``heldout.json``) apart
-from the rest. If fixing the length removes most of the gap to
+ground-truth length tercile, for the items of clips that show a held-out composition (``heldout.json``) apart
+from the rest, and by the item's number of phases (``labels/NAME.json`` segments; time-ranged items, one phase cut
+from a longer clip, apart). If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 
 ``--other DIR`` adds the row "real (another corpus build)": real test motions of another build against this ground
@@ -43,6 +44,7 @@ from parco.model_zoo import PromptError, Sampling, add_sampling_arguments
 
 ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)",
         "real (another corpus build)")
+PHASES = (1, 2, 3, 0)   # phase_counts: whole clips of 1-3 phases, then time-ranged items (0)
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
 
 
@@ -89,15 +91,15 @@ def heldout_clips(root) -> set[str]:
 
 
 def phase_counts(root, items) -> dict[str, int]:
-    """``{item name: phases}``: the segments ("then" clauses) of a whole-clip item's ``labels/NAME.json``, 1 for a
-    time-ranged item (one segment); empty without labels (not a corpus build)."""
+    """``{item name: phases}``: the segments ("then" clauses) of a whole-clip item's ``labels/NAME.json``, 0 for a
+    time-ranged item (one segment cut from a longer clip, starting and ending mid-motion); empty without labels."""
     out = {}
     for it in items:
         clip, _, line = it.name.partition("#")
         path = Path(root) / "labels" / f"{clip}.json"
         if not path.is_file():
             return {}
-        out[it.name] = 1 if line else len(json.loads(path.read_text(encoding="utf-8"))["segments"])
+        out[it.name] = 0 if line else len(json.loads(path.read_text(encoding="utf-8"))["segments"])
     return out
 
 
@@ -147,7 +149,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std(),
                             "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist(),
                             "heldout_items": int(novel.sum()),
-                            "phase_items": [int((n_phases == k).sum()) for k in (1, 2, 3)]}}
+                            "phase_items": [int((n_phases == k).sum()) for k in PHASES]}}
     # per row: its motions, the text embeddings they are matched with, length terciles, held-out mask, phase counts
     per_row = {name: (ms, text_emb, third, novel, n_phases) for name, ms in motions.items()}
     if other is not None and ROWS[4] in rows:
@@ -180,8 +182,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)]}
         if 2 <= novel.sum() <= len(novel) - 2 and 2 <= e_novel.sum() <= len(e_novel) - 2:
             out[name]["fid_heldout"] = [M.fid(gt[novel], e[e_novel]), M.fid(gt[~novel], e[~e_novel])]
-        if all(min((n_phases == k).sum(), (e_phases == k).sum()) >= 2 for k in (1, 2, 3)):
-            out[name]["fid_by_phases"] = [M.fid(gt[n_phases == k], e[e_phases == k]) for k in (1, 2, 3)]
+        if all(min((n_phases == k).sum(), (e_phases == k).sum()) >= 2 for k in PHASES):
+            out[name]["fid_by_phases"] = [M.fid(gt[n_phases == k], e[e_phases == k]) for k in PHASES]
     return out
 
 
@@ -221,8 +223,8 @@ def table(reps: list[dict]) -> str:
             lines.append(f"{name:34s} {v[0]:8.4f} {v[1]:8.4f}")
     if all("fid_by_phases" in x[name] for x in reps for name in ROWS if name in x):
         sizes = np.mean([x["ground truth"]["phase_items"] for x in reps], axis=0)
-        lines += ["", "FID by the item's number of phases, 1 / 2 / 3 (about " + " / ".join(f"{k:.0f}" for k in sizes)
-                  + " items)"]
+        lines += ["", "FID by item: whole clips of 1 / 2 / 3 phases, one phase cut from a longer clip (about "
+                  + " / ".join(f"{k:.0f}" for k in sizes) + " items)"]
         for name in (r for r in ROWS if r in reps[0]):
             v = np.mean([x[name]["fid_by_phases"] for x in reps], axis=0)
             lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))

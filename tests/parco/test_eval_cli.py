@@ -122,7 +122,7 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     other = [TestItem(f"x{k}", it.motion, it.captions) for k, it in enumerate(items[::-1] + items[:40])]
     reps = bench.run(ev, items, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
                      replications=1, held=held, other=(other, {o.name for o in other[::3]}, {}),
-                     phases={it.name: 1 + k % 3 for k, it in enumerate(items)})
+                     phases={it.name: k % 4 for k, it in enumerate(items)})
     rep = reps[0]
     assert set(rep) == {"ground truth", *bench.ROWS}
     built = rep["real (another corpus build)"]
@@ -151,7 +151,7 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     assert gaps["root_rot_vel"] == same["root_rot_vel"] and gaps["ric"]["shift"] > 0.5
     assert gaps["vel"]["rough_ratio"] == pytest.approx(0.1 / np.sqrt(2), rel=0.05)   # real steps: std √2
     assert all(name in bench.table(reps) for name in bench.ROWS) and "held-out composition" in bench.table(reps)
-    assert len(rep["VQ-VAE reconstruction"]["fid_by_phases"]) == 3 and "fid_by_phases" not in built  # other: none
+    assert len(rep["VQ-VAE reconstruction"]["fid_by_phases"]) == 4 and "fid_by_phases" not in built  # other: none
     assert sum(rep["ground truth"]["phase_items"]) == rep["VQ-VAE reconstruction"]["items"]
     assert "number of phases" not in bench.table(reps)    # printed only when every row has them
     # a redraw of the same corpus (same names and captions, other motion): the ground truth's items and captions
@@ -186,7 +186,7 @@ def test_fid_breakdown_phase_counts_come_from_the_corpus_labels(tmp_path):
     for it in items:
         clip, _, line = it.name.partition("#")
         segments = len(json.loads((root / "labels" / f"{clip}.json").read_text())["segments"])
-        assert phases[it.name] == (1 if line else segments) and 1 <= phases[it.name] <= 3
+        assert phases[it.name] == (0 if line else segments) and 0 <= phases[it.name] <= 3
     assert any("#" in it.name for it in items) and max(phases.values()) > 1
     assert bench.phase_counts(tmp_path, items) == {}                # no labels: no phase split
 
