@@ -144,7 +144,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
     # items of a clip that shows a held-out composition (its time-ranged segments included, which may show one
     # phase of it only): compositions the model never saw in training
     novel = np.array([it.name.split("#")[0] in held for it in picked])
-    count = lambda its, ph: np.array([(ph or {}).get(it.name, 0) for it in its])  # noqa: E731
+    count = lambda its, ph: np.array([(ph or {}).get(it.name, -1) for it in its])  # noqa: E731  (-1: unknown)
     n_phases = count(picked, phases)
     out = {"ground truth": {"frames_mean": gt_frames.mean(), "frames_std": gt_frames.std(),
                             "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist(),

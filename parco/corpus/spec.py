@@ -309,10 +309,10 @@ def redrawn(spec: ClipSpec, rng, key) -> ClipSpec:
                 return new
         return act
 
-    segs = tuple(Segment(again(seg.root, lambda a: _root_act(rng, a.name)),
-                         again(seg.leg, lambda a: _leg_act(rng, a.name)),
-                         again(seg.backbone, lambda a: _backbone_act(rng, a.name)),
-                         tuple(again(a, lambda a: _arm_act(rng, a.name, a.side)) for a in seg.arms))
+    segs = tuple(Segment(again(seg.root, lambda x: _root_act(rng, x.name)),
+                         again(seg.leg, lambda x: _leg_act(rng, x.name)),
+                         again(seg.backbone, lambda x: _backbone_act(rng, x.name)),
+                         tuple(again(arm, lambda x: _arm_act(rng, x.name, x.side)) for arm in seg.arms))
                  for seg in spec.segments)
     return ClipSpec(segs, spec.text_seed, spec.mirrored_from)
 

@@ -90,6 +90,18 @@ def _model_source(world):
     assert rep.summary()["mmodality"].n == 1 and np.isfinite(rep.summary()["fid"].mean)
 
 
+def _fid_breakdown():
+    """benchmarks/fid_breakdown.py as a module (the benchmarks are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "fid_breakdown.py"
+    spec = importlib.util.spec_from_file_location("fid_breakdown", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
 def ev_embed(ev, motions, batch=32):
     from parco.eval.protocol import embed_raw
 
@@ -99,18 +111,12 @@ def ev_embed(ev, motions, batch=32):
 def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     """benchmarks/fid_breakdown.py's run: its terms add up to its FIDs, the fixed-length row has the ground-truth
     crops' lengths, another build's row is that build's own motions, the table prints every row."""
-    import importlib.util
-    from pathlib import Path
-
     from parco.eval.corpus_evaluator import train_corpus_evaluator
     from parco.eval.sources import CheckpointGenerator, VQReconSource, load_bundle
     from parco.eval.testset import load_test_items
 
     tmp, root, ckpt = world
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "fid_breakdown.py"
-    spec = importlib.util.spec_from_file_location("fid_breakdown", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _fid_breakdown()
     bundle = load_bundle(ckpt)
     ev, _ = train_corpus_evaluator(load_test_items(root, "train"), np.load(root / "Mean.npy"),
                                    np.load(root / "Std.npy"), steps=3, batch=16, hidden=16, emb_dim=16, word_dim=8)
@@ -153,7 +159,8 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     assert all(name in bench.table(reps) for name in bench.ROWS) and "held-out composition" in bench.table(reps)
     assert len(rep["VQ-VAE reconstruction"]["fid_by_phases"]) == 4 and "fid_by_phases" not in built  # other: none
     assert sum(rep["ground truth"]["phase_items"]) == rep["VQ-VAE reconstruction"]["items"]
-    assert "number of phases" not in bench.table(reps)    # printed only when every row has them
+    assert "FID by item" not in bench.table(reps)         # printed only when every row has them
+    assert "FID by item" in bench.table([{k: v for k, v in reps[0].items() if k != bench.ROWS[4]}])
     # a redraw of the same corpus (same names and captions, other motion): the ground truth's items and captions
     twins = [TestItem(it.name, it.motion[::-1].copy(), it.captions) for it in items]
     assert bench.same_items(items, twins).keys() == {it.name for it in items} and not bench.same_items(items, other)
@@ -168,16 +175,10 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
 
 
 def test_fid_breakdown_phase_counts_come_from_the_corpus_labels(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
     from parco.corpus.build import CorpusConfig, build_corpus
     from parco.eval.testset import load_test_items
 
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "fid_breakdown.py"
-    spec = importlib.util.spec_from_file_location("fid_breakdown", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _fid_breakdown()
     root = tmp_path / "c"
     build_corpus(root, CorpusConfig(clips=24, seed=7), jobs=1, log=lambda *_: None)
     items = load_test_items(root, "train")
