@@ -10,6 +10,9 @@ Layout (schema ``ParcoCheckpoint/2``)::
     DIR/stats.safetensors        mean, std (D,) float32: the normalisation statistics
     DIR/extra.safetensors        optional caller tensors (e.g. optimiser state, flattened)
 
+A model's weights may be stored as float16 (``save_checkpoint(..., half=("transformer",))``, listed
+under ``"half"`` in config.json); they load into the float32 model (``load_state_dict`` casts).
+
 Any of the models may be absent (a stage-1 run saves only the VQ-VAE). Every file is
 written atomically (temp file + rename); ``config.json`` is written last, so a directory
 without it is incomplete. Loading rebuilds each model from its stored config and loads
@@ -76,18 +79,36 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
         raise ContractError(path, f"not a readable safetensors file ({type(exc).__name__}: {exc})") from None
 
 
-def save_checkpoint(directory: str | Path, ckpt: Checkpoint) -> Path:
-    """Write ``ckpt`` into ``directory`` (created if needed); returns the directory."""
+def _half_state(state: dict[str, torch.Tensor], where: Path) -> dict[str, torch.Tensor]:
+    """Floating tensors of ``state`` rounded to float16 (others as they are); a value float16 cannot hold is refused."""
+    out = {k: v.detach().to(torch.float16) if v.is_floating_point() else v for k, v in state.items()}
+    bad = [k for k, v in out.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise ContractError(where, f"{len(bad)} tensors overflow float16 (first: {bad[0]}); store them as float32")
+    return out
+
+
+def save_checkpoint(directory: str | Path, ckpt: Checkpoint, *, half: tuple[str, ...] = ()) -> Path:
+    """Write ``ckpt`` into ``directory`` (created if needed); returns the directory.
+
+    ``half`` names models (``"vqvae"``, ``"transformer"``) whose floating weights are stored as float16: half
+    the bytes (the embedded model's size limit). ``config.json`` lists them under ``"half"``; loading casts
+    them back into the float32 models, so a loaded model computes in float32 with float16-rounded weights."""
     directory = Path(directory)
+    if not set(half) <= {"vqvae", "transformer"}:
+        raise ValueError(f"half must name 'vqvae' and/or 'transformer', got {half}")
     directory.mkdir(parents=True, exist_ok=True)
     files = []
     if ckpt.vqvae is not None:
         if ckpt.vqvae.dataset != ckpt.dataset:
             raise ContractError(directory, f"VQ-VAE built for {ckpt.vqvae.dataset!r}, checkpoint says {ckpt.dataset!r}")
-        _write_tensors(directory / "vqvae.safetensors", ckpt.vqvae.state_dict())
+        state = ckpt.vqvae.state_dict()
+        _write_tensors(directory / "vqvae.safetensors", _half_state(state, directory) if "vqvae" in half else state)
         files.append("vqvae.safetensors")
     if ckpt.transformer is not None:
-        _write_tensors(directory / "transformer.safetensors", ckpt.transformer.state_dict())
+        state = ckpt.transformer.state_dict()
+        _write_tensors(directory / "transformer.safetensors",
+                       _half_state(state, directory) if "transformer" in half else state)
         files.append("transformer.safetensors")
     if (ckpt.mean is None) != (ckpt.std is None):
         raise ContractError(directory, "mean and std must be given together")
@@ -108,6 +129,7 @@ def save_checkpoint(directory: str | Path, ckpt: Checkpoint) -> Path:
         "vq_config": ckpt.vqvae.cfg.to_dict() if ckpt.vqvae is not None else None,
         "transformer_config": ckpt.transformer.cfg.to_dict() if ckpt.transformer is not None else None,
         "files": files,
+        **({"half": sorted(half)} if half else {}),
         "extra": json.loads(json.dumps(ckpt.extra)),  # must be plain JSON
     })
     return directory

@@ -195,4 +195,33 @@ class ParCoTransformer(nn.Module):
         return {"trainable": trainable, "fixed": fixed, "total": trainable + fixed}
 
 
-__all__ = ["ParCoTransformer", "PartStream", "Block", "Attention", "Coordination", "sincos_table"]
+def deepened_state(model: ParCoTransformer, state: dict[str, torch.Tensor], layers: int) -> dict[str, torch.Tensor]:
+    """``state`` of a model with ``layers`` layers (otherwise ``model``'s config) plus ``model``'s own layers
+    ``layers..n_layers-1`` set to start as the identity, so that training a deeper model can start from a
+    trained shallower one's outputs.
+
+    Each new block's output projections (``attn.proj``, ``mlp.proj``) are zero, so the block adds nothing; each
+    new coordination step's last FuseMLP layer is zero (GELU(0) = 0: the fusion adds nothing) and its
+    LayerNorm has unit gain and zero shift. The step still replaces the stream by its normalised value,
+    which ``ln_f`` then normalises again: the logits change only by the LayerNorm eps (about 1e-5 relative).
+    The new layers' other weights keep ``model``'s initialisation, so they learn once the projections do."""
+    if not 0 < layers <= model.cfg.n_layers:
+        raise ValueError(f"layers must be in 1..{model.cfg.n_layers}, got {layers}")
+    out = dict(state)
+    own = model.state_dict()
+    for name in model.part_names:
+        for i in range(layers, model.cfg.n_layers):
+            keys = [k for k in own if k.startswith((f"parts.{name}.blocks.{i}.", f"parts.{name}.coord.{i}."))]
+            last_fuse = f"parts.{name}.coord.{i}.fuse.{len(model.parts[name].coord[str(i)].fuse) - 1}." \
+                if model.cfg.fuse else None
+            for k in keys:
+                w = own[k].clone()
+                if k.rsplit(".", 1)[0].endswith(("attn.proj", "mlp.proj")) or (last_fuse and k.startswith(last_fuse)):
+                    w.zero_()
+                elif ".coord." in k and ".ln." in k:
+                    w.fill_(1.0 if k.endswith("weight") else 0.0)
+                out[k] = w
+    return out
+
+
+__all__ = ["ParCoTransformer", "PartStream", "Block", "Attention", "Coordination", "sincos_table", "deepened_state"]

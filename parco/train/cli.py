@@ -92,7 +92,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--init", default=None, help="start from this checkpoint's transformer weights "
                                                   "(fine-tuning: same model config, fresh optimiser; a checkpoint "
                                                   "without phase slots is widened to --phases K, new inputs "
-                                                  "weighted 0)")
+                                                  "weighted 0; one with fewer layers is deepened to "
+                                                  "--set n_layers=N, new layers starting as the identity)")
     t2m.add_argument("--cond-drop", type=float, default=0.0,
                      help="probability of training a sample on the null (all-zero) condition, for "
                           "classifier-free guidance at sampling time (official: 0)")

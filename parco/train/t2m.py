@@ -179,11 +179,15 @@ def init_transformer(path: str, model, spec: dict) -> None:
     condition that is a prefix of the new one, so its condition projections are copied into the first
     columns and the new columns start at zero: the fine-tune starts from the source's exact outputs. (A
     source with K > 0 slots is no prefix: its last slot averages the later phases.) ``bilateral`` may
-    differ: it changes what the side slots hold, not where the condition's values are; so may ``dropout``."""
+    differ: it changes what the side slots hold, not where the condition's values are; so may ``dropout``.
+    A model with more layers (``n_layers``) starts from a source with fewer: the source's layers are copied and
+    the new ones appended as the identity (``parco.transformer.deepened_state``), so the fine-tune starts from
+    the source's outputs (to the LayerNorm eps)."""
     from dataclasses import replace
 
     from parco.errors import ContractError
     from parco.text import side_dim
+    from parco.transformer import deepened_state
 
     source = load_bundle(path, need_transformer=True)
     src_spec, state = dict(source.text_encoder or {}), source.transformer.state_dict()
@@ -191,6 +195,9 @@ def init_transformer(path: str, model, spec: dict) -> None:
         src_spec = {k: v for k, v in src_spec.items() if k != "bilateral"} | \
             ({"bilateral": True} if spec.get("bilateral") else {})
     source_cfg = replace(source.transformer.cfg, dropout=model.cfg.dropout)   # dropout holds no weights
+    if source_cfg.n_layers < model.cfg.n_layers:   # deepening: the new layers start as the identity
+        state = deepened_state(model, state, source_cfg.n_layers)
+        source_cfg = replace(source_cfg, n_layers=model.cfg.n_layers)
     width, phases = source_cfg.cond_dim, spec.get("phases", 0)
     if (phases and src_spec == {k: v for k, v in spec.items() if k != "phases"}
             and source_cfg == replace(model.cfg, cond_dim=width)):

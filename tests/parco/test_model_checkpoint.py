@@ -140,3 +140,26 @@ def test_shipped_default_checkpoint_is_current_layout():
     assert meta["schema"] == SCHEMA
     ck = load_checkpoint(DEFAULT_DIR)
     assert list(ck.transformer.parts) == list(ck.transformer.cfg.part_names)
+
+
+def test_half_storage_halves_the_file_and_loads_rounded_weights_into_float32(tmp_path, models):
+    vq, trans = models
+    save_checkpoint(tmp_path / "full", Checkpoint("humanml3d", vq, trans))
+    save_checkpoint(tmp_path / "half", Checkpoint("humanml3d", vq, trans), half=("transformer",))
+    size = lambda d, f: (tmp_path / d / f).stat().st_size  # noqa: E731
+    assert size("half", "transformer.safetensors") < 0.51 * size("full", "transformer.safetensors")
+    assert size("half", "vqvae.safetensors") == size("full", "vqvae.safetensors")
+    assert json.loads((tmp_path / "half" / "config.json").read_text())["half"] == ["transformer"]
+    assert "half" not in json.loads((tmp_path / "full" / "config.json").read_text())
+    ck = load_checkpoint(tmp_path / "half")
+    got = ck.transformer.state_dict()
+    for k, v in trans.state_dict().items():
+        assert got[k].dtype == torch.float32 and torch.equal(got[k], v.half().float()), k
+    assert not torch.equal(got["parts.Root.head.weight"], trans.parts["Root"].head.weight)   # rounded, not kept
+    with pytest.raises(ValueError, match="half must name"):
+        save_checkpoint(tmp_path / "bad", Checkpoint("humanml3d", vq, trans), half=("stats",))
+    big = ParCoTransformer(trans.cfg)
+    with torch.no_grad():
+        big.parts["Root"].head.weight[0, 0] = 1e6
+    with pytest.raises(ContractError, match="overflow float16 .*parts.Root.head.weight"):
+        save_checkpoint(tmp_path / "big", Checkpoint("humanml3d", transformer=big), half=("transformer",))

@@ -143,3 +143,26 @@ def test_paper_preset_builds_and_samples_on_cpu():
     model = ParCoTransformer(TransformerConfig.preset("paper")).eval()
     res = sample(model, torch.randn(1, 512), max_tokens=3, min_tokens=3)
     assert res.tokens.shape == (1, 6, 3) and int(res.lengths[0]) == 3
+
+
+@pytest.mark.parametrize("overrides", [{}, {"fuse_variant": "paper"}, {"fuse": False}, {"parts": "uplow"}])
+def test_deepened_state_starts_a_deeper_model_from_the_shallower_ones_outputs(overrides):
+    from dataclasses import replace
+
+    from parco.transformer import deepened_state
+
+    cfg = TransformerConfig.preset("tiny", cond_dim=12, **overrides)
+    source = _scaled(ParCoTransformer(cfg), std=0.1).eval()
+    deep = ParCoTransformer(replace(cfg, n_layers=cfg.n_layers + 2)).eval()
+    deep.load_state_dict(deepened_state(deep, source.state_dict(), cfg.n_layers))   # strict: every key given
+    idx, cond = torch.randint(0, cfg.vocab_size, (3, cfg.n_parts, 9)), torch.randn(3, 12)
+    want = source(idx, cond)
+    assert torch.allclose(deep(idx, cond), want, atol=1e-4 * float(want.abs().max()))
+    # the new layers learn: their output projections get gradients at once
+    deep.train()
+    deep(idx, cond).logsumexp(-1).sum().backward()
+    stream = deep.parts[cfg.part_names[0]]
+    assert stream.blocks[cfg.n_layers].mlp["proj"].weight.grad.abs().max() > 0
+    assert stream.blocks[cfg.n_layers].attn.proj.weight.grad.abs().max() > 0
+    with pytest.raises(ValueError, match="layers must be in"):
+        deepened_state(deep, source.state_dict(), 0)

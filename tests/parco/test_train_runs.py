@@ -117,6 +117,19 @@ def test_t2m_fine_tune_from_a_checkpoint_with_null_conditions(trained):
     assert load_bundle(nodrop / "last").transformer.cfg.dropout == 0
 
 
+def test_t2m_fine_tune_deepens_a_checkpoint_with_identity_layers(trained):
+    """--init into a model with more layers: the source's layers are copied and the new ones start as the identity,
+    so the deeper model's step-0 validation is the source's last one (to the LayerNorm eps); then it trains."""
+    root, data, _ = trained
+    source = train_t2m(_t2m_cfg(root, data, "dp_source", 20))
+    cfg = _t2m_cfg(root, data, "dp", 10)
+    deep = train_t2m(T2MTrainConfig(**{**cfg.__dict__, "init": str(source / "last"), "overrides": ("n_layers=5",)}))
+    start, end = _rows(deep / "val.csv")[0], _rows(deep / "val.csv")[-1]
+    assert float(start["val_loss"]) == pytest.approx(float(_rows(source / "val.csv")[-1]["val_loss"]), rel=1e-4)
+    assert load_bundle(deep / "last").transformer.cfg.n_layers == 5
+    assert start["val_loss"] != end["val_loss"]
+
+
 def test_t2m_fine_tune_widens_a_checkpoint_to_phase_slots(trained):
     """--init from a run without phase slots: its condition is a prefix of the new one, the new columns start
     at zero, so the widened model's step-0 validation is exactly the source's; narrowing is refused."""
