@@ -20,6 +20,10 @@ build's own items and captions, an independent real draw. A redraw of this corpu
 ``--clips`` with ``--redraw 1``): the same items with the same captions (those drawn for the ground truth), their
 motion drawn again by the corpus's generator; that is what a perfect text-to-motion model scores here, the floor for
 the generated rows. The VQ-VAE row is paired with the ground truth motion by motion and sits below any such floor.
+That floor knows each item: whether it is a whole clip or a phase cut from a longer one, and which clip. With
+``--other-match caption`` each ground-truth item is paired instead with the redrawn motion of an item drawn among
+all test items that carry the same caption text: a perfect model that knows only the caption (the sharper floor
+where one caption text belongs to several items, e.g. a whole one-phase clip and a phase cut from a longer clip).
 """
 from __future__ import annotations
 
@@ -119,10 +123,22 @@ def same_items(items, other_items) -> dict:
             and [c.text for c in by_name[it.name].captions] == [c.text for c in it.captions]}
 
 
+def caption_twins(texts, other_items, rng) -> list:
+    """For each caption text, an item drawn uniformly among the ``other_items`` that carry that caption text."""
+    carriers = defaultdict(list)
+    for it in other_items:
+        for c in {c.text for c in it.captions}:
+            carriers[c].append(it)
+    return [carriers[t][rng.integers(len(carriers[t]))] for t in texts]
+
+
 def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, rep: int, seed: int,
-                batch: int = 32, rows=ROWS, held: set[str] = frozenset(), other=None, phases=None) -> dict:
+                batch: int = 32, rows=ROWS, held: set[str] = frozenset(), other=None, phases=None,
+                other_match: str = "item") -> dict:
     """``other``: (test items, held-out clips, phase counts) of another build of the corpus, for the last row (its own
-    rng, so the ground truth does not depend on it); ``phases``: ``phase_counts`` of ``items`` (FID per count)."""
+    rng, so the ground truth does not depend on it); ``phases``: ``phase_counts`` of ``items`` (FID per count);
+    ``other_match``: a redraw's twin of each ground-truth item is the same item ("item") or an item drawn among
+    those carrying the same caption text ("caption")."""
     rng = np.random.default_rng(seed + rep)
     picked, captions, crops = draw_items(items, rng, batch)
     n = len(picked)
@@ -162,6 +178,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
             keep = (len(twins) // batch) * batch
             o_picked = [twins[it.name] for it in picked if it.name in twins][:keep]
             o_captions = [c for it, c in zip(picked, captions) if it.name in twins][:keep]
+            if other_match == "caption":
+                o_picked = caption_twins([c.text for c in o_captions], o_items, o_rng)
             o_crops = [crop_motion(it.motion, o_rng) for it in o_picked]
         else:                       # another build: its own items, as many as the others at most
             o_picked, o_captions, o_crops = (x[:n] for x in draw_items(o_items, o_rng, batch))
@@ -188,11 +206,13 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
 
 
 def run(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerator, replications: int = 2,
-        seed: int = 0, rows=ROWS, held: set[str] = frozenset(), other=None, phases=None) -> list[dict]:
+        seed: int = 0, rows=ROWS, held: set[str] = frozenset(), other=None, phases=None,
+        other_match: str = "item") -> list[dict]:
     reps = []
     for r in range(replications):
         t0 = time.time()
-        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held, other=other, phases=phases))
+        reps.append(replication(evaluator, items, vq, gen, r, seed, rows=rows, held=held, other=other, phases=phases,
+                                other_match=other_match))
         print(f"replication {r + 1}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     return reps
 
@@ -255,6 +275,10 @@ def main(argv=None) -> int:
                     help="another build of the corpus (another --seed, or this one with --redraw K: the same captions, "
                          "the motion drawn again): its real test motions are the row 'real (another corpus build)', "
                          "the score of a perfect generator on this many items; adds that row")
+    ap.add_argument("--other-match", default="item", choices=("item", "caption"),
+                    help="with a redraw as --other: pair each ground-truth item with its own redrawn item (item), or "
+                         "with an item drawn among those that carry the same caption text (caption: a perfect "
+                         "model that knows only the caption)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("-o", "--output", default=None, help="write the per-replication numbers as JSON")
     a = ap.parse_args(argv)
@@ -283,12 +307,13 @@ def main(argv=None) -> int:
         other = (o_items, heldout_clips(a.other), phase_counts(a.other, o_items)) if a.other else None
         print(f"{a.checkpoint}: sampling {gen.sampling.label() or 'official'}; "
               f"{len(items)} test items; evaluator {evaluator.name}; {a.replications} replications", flush=True)
-        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held, other, phase_counts(a.dataset, items))
+        reps = run(evaluator, items, vq, gen, a.replications, a.seed, rows, held, other, phase_counts(a.dataset, items),
+                   a.other_match)
     print(table(reps))
     if a.output:
         with open(a.output, "w") as f:
             json.dump({"checkpoint": a.checkpoint, "sampling": dataclasses.asdict(gen.sampling),
-                       "rows": rows, "replications": reps}, f, indent=1, default=float)
+                       "rows": rows, "other_match": a.other_match, "replications": reps}, f, indent=1, default=float)
     return 0
 
 

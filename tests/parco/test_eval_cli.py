@@ -1,6 +1,7 @@
 """``parco eval`` end to end on a synthetic dataset with a tiny random checkpoint (in-process)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -172,6 +173,20 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     mirrored = [crop_motion(by_name[it.name].motion, o_rng) for it in picked]
     assert rep["real (another corpus build)"]["fid"] == pytest.approx(bench.M.fid(ev_embed(ev, crops),
                                                                                    ev_embed(ev, mirrored)), rel=1e-6)
+    # matched by caption only: with every caption text on one item the twins are the same; a text on two items
+    # draws either item's redrawn motion
+    unique = [TestItem(it.name, it.motion, [dataclasses.replace(c, text=f"{it.name}: {c.text}") for c in it.captions])
+              for it in items]
+    utwins = [TestItem(it.name, it.motion[::-1].copy(), it.captions) for it in unique]
+    by = {m: bench.run(ev, unique, VQReconSource(bundle), CheckpointGenerator(bundle, encoder=HashEncoder(), batch=8),
+                       replications=1, rows=(bench.ROWS[4],), other=(utwins, set(), {}), other_match=m)[0]
+          for m in ("item", "caption")}
+    assert by["caption"][bench.ROWS[4]]["fid"] == pytest.approx(by["item"][bench.ROWS[4]]["fid"], rel=1e-9)
+    shared = [TestItem("a", twins[0].motion, twins[0].captions), TestItem("b", twins[1].motion, twins[0].captions),
+              TestItem("c", twins[2].motion, twins[2].captions)]
+    texts = [twins[0].captions[0].text] * 200 + [twins[2].captions[0].text] * 20
+    got = [t.name for t in bench.caption_twins(texts, shared, np.random.default_rng(0))]
+    assert set(got[:200]) == {"a", "b"} and 60 < got[:200].count("a") < 140 and set(got[200:]) == {"c"}
 
 
 def test_fid_breakdown_phase_counts_come_from_the_corpus_labels(tmp_path):
