@@ -304,6 +304,9 @@ def main(argv=None) -> int:
         gen = S.CheckpointGenerator(bundle, sampling=how, official=False)   # what parco run samples with
         held = heldout_clips(a.dataset)
         o_items = load_test_items(a.other, "test") if a.other else None
+        if a.other_match == "caption" and (o_items is None or len(same_items(items, o_items)) < 0.9 * len(items)):
+            ap.error(f"--other-match caption needs --other DIR, a redraw of {a.dataset} (parco corpus build with its "
+                     f"--seed and --clips and --redraw K); " + (f"{a.other} is not one" if a.other else "none given"))
         other = (o_items, heldout_clips(a.other), phase_counts(a.other, o_items)) if a.other else None
         print(f"{a.checkpoint}: sampling {gen.sampling.label() or 'official'}; "
               f"{len(items)} test items; evaluator {evaluator.name}; {a.replications} replications", flush=True)

@@ -129,7 +129,7 @@ def save_checkpoint(directory: str | Path, ckpt: Checkpoint, *, half: tuple[str,
         "vq_config": ckpt.vqvae.cfg.to_dict() if ckpt.vqvae is not None else None,
         "transformer_config": ckpt.transformer.cfg.to_dict() if ckpt.transformer is not None else None,
         "files": files,
-        **({"half": sorted(half)} if half else {}),
+        **({"half": h} if (h := sorted(m for m in half if getattr(ckpt, m) is not None)) else {}),
         "extra": json.loads(json.dumps(ckpt.extra)),  # must be plain JSON
     })
     return directory

@@ -203,7 +203,7 @@ def deepened_state(model: ParCoTransformer, state: dict[str, torch.Tensor], laye
     Each new block's output projections (``attn.proj``, ``mlp.proj``) are zero, so the block adds nothing; each
     new coordination step's last FuseMLP layer is zero (GELU(0) = 0: the fusion adds nothing) and its
     LayerNorm has unit gain and zero shift. The step still replaces the stream by its normalised value,
-    which ``ln_f`` then normalises again: the logits change only by the LayerNorm eps (about 1e-5 relative).
+    which ``ln_f`` then normalises again: the logits change only through the LayerNorm eps (about 1e-6 relative).
     The new layers' other weights keep ``model``'s initialisation, so they learn once the projections do."""
     if not 0 < layers <= model.cfg.n_layers:
         raise ValueError(f"layers must be in 1..{model.cfg.n_layers}, got {layers}")

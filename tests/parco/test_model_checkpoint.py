@@ -156,6 +156,8 @@ def test_half_storage_halves_the_file_and_loads_rounded_weights_into_float32(tmp
     for k, v in trans.state_dict().items():
         assert got[k].dtype == torch.float32 and torch.equal(got[k], v.half().float()), k
     assert not torch.equal(got["parts.Root.head.weight"], trans.parts["Root"].head.weight)   # rounded, not kept
+    save_checkpoint(tmp_path / "t", Checkpoint("humanml3d", transformer=trans), half=("vqvae", "transformer"))
+    assert json.loads((tmp_path / "t" / "config.json").read_text())["half"] == ["transformer"]   # what is stored
     with pytest.raises(ValueError, match="half must name"):
         save_checkpoint(tmp_path / "bad", Checkpoint("humanml3d", vq, trans), half=("stats",))
     big = ParCoTransformer(trans.cfg)
