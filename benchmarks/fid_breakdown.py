@@ -97,13 +97,15 @@ def heldout_clips(root) -> set[str]:
 def phase_counts(root, items) -> dict[str, int]:
     """``{item name: phases}``: the segments ("then" clauses) of a whole-clip item's ``labels/NAME.json``, 0 for a
     time-ranged item (one segment cut from a longer clip, starting and ending mid-motion); empty without labels."""
-    out = {}
+    out, segments = {}, {}
     for it in items:
         clip, _, line = it.name.partition("#")
-        path = Path(root) / "labels" / f"{clip}.json"
-        if not path.is_file():
-            return {}
-        out[it.name] = 0 if line else len(json.loads(path.read_text(encoding="utf-8"))["segments"])
+        if clip not in segments:           # one read per clip: its whole item and its time-ranged ones
+            path = Path(root) / "labels" / f"{clip}.json"
+            if not path.is_file():
+                return {}
+            segments[clip] = len(json.loads(path.read_text(encoding="utf-8"))["segments"])
+        out[it.name] = 0 if line else segments[clip]
     return out
 
 
@@ -113,6 +115,9 @@ def draw_items(items, rng, batch: int = 32):
     picked = [items[i] for i in order[:(len(items) // batch) * batch]]
     draws = [it.draw(rng) for it in picked]
     return picked, [d[0] for d in draws], [d[1] for d in draws]
+
+
+REDRAW_SHARE = 0.9   # another build holding this share of the items (same name, same captions) is a redraw
 
 
 def same_items(items, other_items) -> dict:
@@ -174,7 +179,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
         o_items, o_held, o_phases = other
         o_rng = np.random.default_rng([seed + rep, 1])
         twins = same_items(picked, o_items)
-        if len(twins) >= 0.9 * n:   # a redraw of this corpus (``--redraw``): the same items and captions, new motion
+        if len(twins) >= REDRAW_SHARE * n:   # a redraw (``--redraw``): the same items and captions, new motion
             keep = (len(twins) // batch) * batch
             o_picked = [twins[it.name] for it in picked if it.name in twins][:keep]
             o_captions = [c for it, c in zip(picked, captions) if it.name in twins][:keep]
@@ -304,7 +309,8 @@ def main(argv=None) -> int:
         gen = S.CheckpointGenerator(bundle, sampling=how, official=False)   # what parco run samples with
         held = heldout_clips(a.dataset)
         o_items = load_test_items(a.other, "test") if a.other else None
-        if a.other_match == "caption" and (o_items is None or len(same_items(items, o_items)) < 0.9 * len(items)):
+        if a.other_match == "caption" and (o_items is None
+                                           or len(same_items(items, o_items)) < REDRAW_SHARE * len(items)):
             ap.error(f"--other-match caption needs --other DIR, a redraw of {a.dataset} (parco corpus build with its "
                      f"--seed and --clips and --redraw K); " + (f"{a.other} is not one" if a.other else "none given"))
         other = (o_items, heldout_clips(a.other), phase_counts(a.other, o_items)) if a.other else None

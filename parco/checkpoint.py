@@ -97,18 +97,17 @@ def save_checkpoint(directory: str | Path, ckpt: Checkpoint, *, half: tuple[str,
     directory = Path(directory)
     if not set(half) <= {"vqvae", "transformer"}:
         raise ValueError(f"half must name 'vqvae' and/or 'transformer', got {half}")
+    halved = sorted(m for m in half if getattr(ckpt, m) is not None)   # what is stored as float16
+    stored = lambda name, state: _half_state(state, directory) if name in halved else state  # noqa: E731
     directory.mkdir(parents=True, exist_ok=True)
     files = []
     if ckpt.vqvae is not None:
         if ckpt.vqvae.dataset != ckpt.dataset:
             raise ContractError(directory, f"VQ-VAE built for {ckpt.vqvae.dataset!r}, checkpoint says {ckpt.dataset!r}")
-        state = ckpt.vqvae.state_dict()
-        _write_tensors(directory / "vqvae.safetensors", _half_state(state, directory) if "vqvae" in half else state)
+        _write_tensors(directory / "vqvae.safetensors", stored("vqvae", ckpt.vqvae.state_dict()))
         files.append("vqvae.safetensors")
     if ckpt.transformer is not None:
-        state = ckpt.transformer.state_dict()
-        _write_tensors(directory / "transformer.safetensors",
-                       _half_state(state, directory) if "transformer" in half else state)
+        _write_tensors(directory / "transformer.safetensors", stored("transformer", ckpt.transformer.state_dict()))
         files.append("transformer.safetensors")
     if (ckpt.mean is None) != (ckpt.std is None):
         raise ContractError(directory, "mean and std must be given together")
@@ -129,7 +128,7 @@ def save_checkpoint(directory: str | Path, ckpt: Checkpoint, *, half: tuple[str,
         "vq_config": ckpt.vqvae.cfg.to_dict() if ckpt.vqvae is not None else None,
         "transformer_config": ckpt.transformer.cfg.to_dict() if ckpt.transformer is not None else None,
         "files": files,
-        **({"half": h} if (h := sorted(m for m in half if getattr(ckpt, m) is not None)) else {}),
+        **({"half": halved} if halved else {}),
         "extra": json.loads(json.dumps(ckpt.extra)),  # must be plain JSON
     })
     return directory

@@ -32,6 +32,7 @@ in ``parco.sampling``, which reads the weights of these modules.
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -203,24 +204,28 @@ def deepened_state(model: ParCoTransformer, state: dict[str, torch.Tensor], laye
     Each new block's output projections (``attn.proj``, ``mlp.proj``) are zero, so the block adds nothing; each
     new coordination step's last FuseMLP layer is zero (GELU(0) = 0: the fusion adds nothing) and its
     LayerNorm has unit gain and zero shift. The step still replaces the stream by its normalised value,
-    which ``ln_f`` then normalises again: the logits change only through the LayerNorm eps (about 1e-6 relative).
+    which ``ln_f`` then normalises again: the logits change only through the LayerNorm eps (by 5e-6 of
+    their largest value on the embedded model).
     The new layers' other weights keep ``model``'s initialisation, so they learn once the projections do."""
     if not 0 < layers <= model.cfg.n_layers:
         raise ValueError(f"layers must be in 1..{model.cfg.n_layers}, got {layers}")
     out = dict(state)
-    own = model.state_dict()
-    for name in model.part_names:
+    for name, part in model.parts.items():
         for i in range(layers, model.cfg.n_layers):
-            keys = [k for k in own if k.startswith((f"parts.{name}.blocks.{i}.", f"parts.{name}.coord.{i}."))]
-            last_fuse = f"parts.{name}.coord.{i}.fuse.{len(model.parts[name].coord[str(i)].fuse) - 1}." \
-                if model.cfg.fuse else None
-            for k in keys:
-                w = own[k].clone()
-                if k.rsplit(".", 1)[0].endswith(("attn.proj", "mlp.proj")) or (last_fuse and k.startswith(last_fuse)):
-                    w.zero_()
-                elif ".coord." in k and ".ln." in k:
-                    w.fill_(1.0 if k.endswith("weight") else 0.0)
-                out[k] = w
+            block = copy.deepcopy(part.blocks[i])
+            zeroed = [block.attn.proj, block.mlp["proj"]]
+            new = {f"blocks.{i}": block}
+            if model.cfg.fuse:
+                coord = copy.deepcopy(part.coord[str(i)])
+                nn.init.ones_(coord.ln.weight)
+                nn.init.zeros_(coord.ln.bias)
+                zeroed.append(coord.fuse[-1])
+                new[f"coord.{i}"] = coord
+            for layer in zeroed:
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
+            out |= {f"parts.{name}.{prefix}.{k}": v for prefix, module in new.items()
+                    for k, v in module.state_dict().items()}
     return out
 
 
