@@ -14,6 +14,14 @@ from the rest, and by the item's number of phases (``labels/NAME.json`` segments
 from a longer clip, apart). If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 
+Two more views of where the mean term comes from. By caption word: for each word carried by at least
+``WORD_MIN_ITEMS`` items and at most ``WORD_MAX_SHARE`` of them (so not "a" or "the"), the share of the row's mean
+term ``|mu_gen - mu_gt|^2`` that the items carrying it account for (``w_g (dmu_g . dmu) / |dmu|^2``, ``w_g`` their
+share of the items, ``dmu_g`` their mean shift; shares of overlapping groups overlap) and that group's own mean shift.
+By arm symmetry: on the items whose caption ``parco.text.arms_mirrored`` picks ("waves both hands", "claps"), the
+median of ``parco.mirror.wrist_mirror_corr`` (1 = the wrists move as exact mirror images; session 17 found the
+corpus's 0.99 against the model's 0.49 without ``--mirror-arms``).
+
 ``--other DIR`` adds the row "real (another corpus build)": real test motions of another build against this ground
 truth, as many items as the others at most. Another seed (``parco corpus build DIR --clips 4000 --seed 11``): that
 build's own items and captions, an independent real draw. A redraw of this corpus (the same ``--seed`` and
@@ -30,9 +38,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -44,12 +53,33 @@ from parco.eval.corpus_evaluator import CorpusEvaluator, shipped_evaluator
 from parco.eval.testset import MAX_MOTION_LEN, crop_motion, load_test_items
 from parco.eval.threads import torch_threads
 from parco.feature_layout import layout
+from parco.mirror import wrist_mirror_corr
 from parco.model_zoo import PromptError, Sampling, add_sampling_arguments
+from parco.text import arms_mirrored
 
 ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)", "generated (ground-truth length)",
         "real (another corpus build)")
 PHASES = (1, 2, 3, 0)   # phase_counts: whole clips of 1-3 phases, then time-ranged items (0)
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
+WORD_MIN_ITEMS, WORD_MAX_SHARE = 40, 0.3    # the caption words the mean term is split by (module doc)
+_WORDS = re.compile(r"[a-z]+")
+
+
+def mean_term_by_word(gt: np.ndarray, e: np.ndarray, texts) -> dict:
+    """``{word: [items, share of the mean term, the group's own |dmu_g|^2]}`` for the words of the module doc;
+    ``e`` is paired with ``gt`` item by item (same order as ``texts``)."""
+    dmu = e.mean(0) - gt.mean(0)
+    total = float(dmu @ dmu)
+    words = [set(_WORDS.findall(t.lower())) for t in texts]
+    count = Counter(w for ws in words for w in ws)
+    out = {}
+    for w, c in count.items():
+        if c < WORD_MIN_ITEMS or c > WORD_MAX_SHARE * len(texts) or total <= 0:
+            continue
+        m = np.array([w in ws for ws in words])
+        d = e[m].mean(0) - gt[m].mean(0)
+        out[w] = [int(c), float(m.mean() * (d @ dmu) / total), float(d @ d)]
+    return out
 
 
 def pooled(motions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -171,8 +201,9 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                             "tercile_edges": edges.tolist(), "tercile_sizes": np.bincount(third, minlength=3).tolist(),
                             "heldout_items": int(novel.sum()),
                             "phase_items": [int((n_phases == k).sum()) for k in PHASES]}}
-    # per row: its motions, the text embeddings they are matched with, length terciles, held-out mask, phase counts
-    per_row = {name: (ms, text_emb, third, novel, n_phases) for name, ms in motions.items()}
+    # per row: its motions, the text embeddings they are matched with, length terciles, held-out mask, phase counts,
+    # caption texts
+    per_row = {name: (ms, text_emb, third, novel, n_phases, texts) for name, ms in motions.items()}
     if other is not None and ROWS[4] in rows:
         # real motion of another build: a redraw's (the same captions) is what a perfect text-to-motion model
         # scores here, another seed's an independent real draw with its own caption mix
@@ -190,8 +221,9 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
             o_picked, o_captions, o_crops = (x[:n] for x in draw_items(o_items, o_rng, batch))
         o_frames = np.array([len(c) for c in o_crops], float)
         per_row[ROWS[4]] = (o_crops, embed_texts(o_captions), np.digitize(o_frames, edges, right=True),
-                            np.array([it.name.split("#")[0] in o_held for it in o_picked]), count(o_picked, o_phases))
-    for name, (ms, t_emb, e_third, e_novel, e_phases) in per_row.items():
+                            np.array([it.name.split("#")[0] in o_held for it in o_picked]), count(o_picked, o_phases),
+                            [c.text for c in o_captions])
+    for name, (ms, t_emb, e_third, e_novel, e_phases, e_texts) in per_row.items():
         e = emb(ms)
         mean_term, cov_term = M.fid_terms(gt, e)
         frames = np.array([min(len(m), MAX_MOTION_LEN) for m in ms], float)
@@ -202,7 +234,12 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      "frames_corr_gt": float(np.corrcoef(frames, gt_frames)[0, 1])
                      if paired and frames.std() > 0 else None,
                      "features": feature_gaps(gt_stats, ms, gen.dataset),
-                     "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)]}
+                     "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)],
+                     "mirror_corr": float(np.nanmedian([wrist_mirror_corr(m, gen.dataset)
+                                                        for m, t in zip(ms, e_texts) if arms_mirrored(t)] or [np.nan])),
+                     "mirror_items": int(sum(arms_mirrored(t) for t in e_texts))}
+        if paired:
+            out[name]["mean_term_by_word"] = mean_term_by_word(gt, e, e_texts)
         if 2 <= novel.sum() <= len(novel) - 2 and 2 <= e_novel.sum() <= len(e_novel) - 2:
             out[name]["fid_heldout"] = [M.fid(gt[novel], e[e_novel]), M.fid(gt[~novel], e[~e_novel])]
         if all(min((n_phases == k).sum(), (e_phases == k).sum()) >= 2 for k in PHASES):
@@ -230,7 +267,7 @@ def table(reps: list[dict]) -> str:
              f"{'MM-Dist':>7s} {'frames':>13s} {'corr':>5s}"]
     for name in (r for r in ROWS if r in reps[0]):
         v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan])
-             for k in reps[0][name] if k not in ("features", "fid_by_length")}
+             for k in reps[0][name] if k not in ("features", "fid_by_length", "mean_term_by_word")}
         lines.append(f"{name:34s} {v['fid']:8.4f} {v['mean_term']:8.4f} {v['cov_term']:8.4f} {v['top1']:6.3f} "
                      f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} "
                      f"{v['frames_corr_gt']:5.2f}")
@@ -253,6 +290,23 @@ def table(reps: list[dict]) -> str:
         for name in (r for r in ROWS if r in reps[0]):
             v = np.mean([x[name]["fid_by_phases"] for x in reps], axis=0)
             lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))
+    first = next(r for r in ROWS if r in reps[0])
+    lines += ["", f"arm symmetry on the items whose caption gives both arms the same action (about "
+              f"{np.mean([x[first]['mirror_items'] for x in reps]):.0f}): median wrist mirror correlation "
+              "(1 = mirror images)"]
+    for name in (r for r in ROWS if r in reps[0]):
+        lines.append(f"{name:34s} {np.nanmean([x[name]['mirror_corr'] for x in reps]):8.3f}")
+    gen_row = next((r for r in (ROWS[2], ROWS[3], ROWS[1]) if r in reps[0]), None)
+    if gen_row is not None:
+        words = defaultdict(list)
+        for x in reps:
+            for w, v in x[gen_row]["mean_term_by_word"].items():
+                words[w].append(v)
+        top = sorted(words, key=lambda w: -np.mean([v[1] for v in words[w]]))[:10]
+        lines += ["", f"{gen_row}: the caption words whose items hold most of its mean term (share of the mean term / "
+                  "the group's own |dmu|^2; shares overlap)"]
+        lines += [f"  {w:12s} {np.mean([v[0] for v in words[w]]):5.0f} items {np.mean([v[1] for v in words[w]]):6.2f} "
+                  f"{np.mean([v[2] for v in words[w]]):8.4f}" for w in top]
     lines += ["", "raw features against the ground-truth crops, per group: mean shift (in real stds) / std ratio / "
               "frame-to-frame-change std ratio"]
     lines.append(f"{'row':34s} " + " ".join(f"{g:>17s}" for g in GROUPS))

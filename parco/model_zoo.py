@@ -36,7 +36,7 @@ FPS = {"humanml3d": 20.0, "kit": 12.5}
 STOP_RULES = ("any", "mean")
 DEFAULT_STOP = "any"
 # the official sampler's values of the settings a checkpoint may recommend otherwise (``Sampling.resolve``)
-OFFICIAL_SAMPLING = {"top_k": 0, "stop": DEFAULT_STOP, "guidance": 1.0, "contrast": 0.0}
+OFFICIAL_SAMPLING = {"top_k": 0, "stop": DEFAULT_STOP, "guidance": 1.0, "contrast": 0.0, "mirror": 0.0}
 
 
 class PromptError(ParcoError):
@@ -98,8 +98,9 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
 
 def add_sampling_arguments(parser, official: bool = False) -> None:
     """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group); read them with
-    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance`` and ``--side-contrast`` default to None: the
-    checkpoint's recommendation, or with ``official`` the official sampler's value (``Sampling.resolve``)."""
+    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance``, ``--side-contrast`` and ``--mirror-arms`` default
+    to None: the checkpoint's recommendation, or with ``official`` the official sampler's value
+    (``Sampling.resolve``)."""
     said = (lambda off, rec: f"Default: {off} (official)") if official else \
         (lambda off, rec: f"Default: the checkpoint's recommended {rec} ({off} when it names none)")
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")
@@ -117,6 +118,10 @@ def add_sampling_arguments(parser, official: bool = False) -> None:
     parser.add_argument("--side-contrast", type=float, default=None, metavar="M", dest="contrast",
                         help="push each sample away from the left-right mirror image of its prompt by M (0 = off; "
                              "not in the paper; a prompt that names no side is unchanged). " + said("0", "scale"))
+    parser.add_argument("--mirror-arms", type=float, default=None, metavar="S", dest="mirror",
+                        help="draw the two arms' codes jointly, favouring mirror-image pairs by S, for prompts whose "
+                             "arm clauses all name both arms ('waves both hands', 'claps'; parco.mirror; 0 = off; "
+                             "not in the paper; categorical sampling only). " + said("0", "scale"))
 
 
 def check_guidance(guidance: float | None, flag: str = "--guidance", off: str = "1 = off") -> None:
@@ -132,13 +137,16 @@ class Sampling:
     """How tokens are drawn (``parco.sampling.sample``'s options), as one value from the flags (``from_args``)
     through ``TextToMotion``, ``parco run`` and the evaluation's ``CheckpointGenerator``.
 
-    ``top_k``, ``stop``, ``guidance`` and ``contrast`` left None are filled by ``resolve``: with the checkpoint's
-    recommendation (``extra["top_k" | "stop" | "guidance" | "contrast"]``, recorded when a model is shipped:
-    docs/training.md), or with ``official=True`` with the official sampler's values (every id, stop rule "any",
-    guidance 1, no contrast), which ``parco eval`` uses unless told. ``top_k`` 0 = sample from every id.
+    ``top_k``, ``stop``, ``guidance``, ``contrast`` and ``mirror`` left None are filled by ``resolve``: with the
+    checkpoint's recommendation (``extra["top_k" | "stop" | "guidance" | "contrast" | "mirror"]``, recorded when a
+    model is shipped: docs/training.md), or with ``official=True`` with the official sampler's values (every id, stop
+    rule "any", guidance 1, no contrast, no mirror coupling), which ``parco eval`` uses unless told. ``top_k`` 0 =
+    sample from every id.
     ``contrast`` (side contrast, 0 = off): the sampler's ``contrast`` scale with the condition of the prompt's
-    left-right mirror image (``parco.text.swap_left_right``) as the negative (``conditions``). Values are checked on
-    construction (one-line ``PromptError``)."""
+    left-right mirror image (``parco.text.swap_left_right``) as the negative (``conditions``). ``mirror`` (0 = off):
+    the scale of the sampler's paired arm draws for the prompts ``parco.text.arms_mirrored`` picks (``parco.mirror``;
+    categorical sampling only, greedy decoding ignores it). Values are checked on construction (one-line
+    ``PromptError``)."""
 
     greedy: bool = False
     top_k: int | None = None
@@ -146,6 +154,7 @@ class Sampling:
     stop: str | None = None
     guidance: float | None = None
     contrast: float | None = None
+    mirror: float | None = None
 
     def __post_init__(self):
         if self.top_k is not None and (isinstance(self.top_k, bool) or not isinstance(self.top_k, (int, np.integer))
@@ -161,11 +170,12 @@ class Sampling:
             raise PromptError(f"--stop is {self.stop!r}; expected one of {', '.join(STOP_RULES)}")
         check_guidance(self.guidance)
         check_guidance(self.contrast, "--side-contrast", "0 = off")
+        check_guidance(self.mirror, "--mirror-arms", "0 = off")
         # plain Python numbers (numpy scalars are accepted and converted)
         object.__setattr__(self, "temperature", float(self.temperature))
         if self.top_k is not None:
             object.__setattr__(self, "top_k", int(self.top_k))
-        for key in ("guidance", "contrast"):
+        for key in ("guidance", "contrast", "mirror"):
             if getattr(self, key) is not None:
                 object.__setattr__(self, key, float(getattr(self, key)))
 
@@ -173,16 +183,17 @@ class Sampling:
     def from_args(cls, args) -> "Sampling":
         """The flags of ``add_sampling_arguments`` (checked)."""
         return cls(greedy=bool(args.greedy), top_k=args.top_k, temperature=float(args.temperature), stop=args.stop,
-                   guidance=args.guidance, contrast=getattr(args, "contrast", None))
+                   guidance=args.guidance, contrast=getattr(args, "contrast", None),
+                   mirror=getattr(args, "mirror", None))
 
     @property
     def resolved(self) -> bool:
-        return None not in (self.top_k, self.stop, self.guidance, self.contrast)
+        return None not in (self.top_k, self.stop, self.guidance, self.contrast, self.mirror)
 
     def resolve(self, extra: dict | None, name: str = "", official: bool = False) -> "Sampling":
         """Every None filled (see the class doc). ``PromptError`` when guidance other than 1 is asked of a model
-        trained without null conditions (``extra["cond_drop"]`` absent or 0), or the checkpoint's recommendation
-        is unusable."""
+        trained without null conditions (``extra["cond_drop"]`` absent or 0), mirror coupling of one without a mirror
+        table (``extra["mirror_table"]`` absent), or the checkpoint's recommendation is unusable."""
         extra = extra or {}
         where = f"{name or 'the checkpoint'}'s extra"
         recommended = {} if official else extra
@@ -205,22 +216,34 @@ class Sampling:
 
         if isinstance(contrast, bool) or not guidance_ok(contrast):
             raise PromptError(f'{where}["contrast"] is {contrast!r}; expected a finite number >= 0')
-        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast))
+        mirror = self.mirror if self.mirror is not None else recommended.get("mirror", OFFICIAL_SAMPLING["mirror"])
+        if isinstance(mirror, bool) or not guidance_ok(mirror):
+            raise PromptError(f'{where}["mirror"] is {mirror!r}; expected a finite number >= 0')
+        if mirror and not extra.get("mirror_table"):     # written with the table by `parco train mirror`
+            raise PromptError(f"mirror coupling {mirror:g} needs a checkpoint with a mirror table (parco train mirror "
+                              f"--data DIR --checkpoint CKPT); {name or 'this checkpoint'} has none (use --mirror-arms 0)")
+        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast),
+                                   mirror=float(mirror))
 
     def options(self) -> dict:
         """``parco.sampling.sample`` keywords (a resolved value only) but the conditions: those come from
-        ``conditions``, which gives the negative one that a contrast other than 0 needs."""
+        ``conditions``, which gives the negative one that a contrast other than 0 needs and the paired arm draws of
+        ``mirror``."""
         if not self.resolved:
             raise ValueError(f"{self} is not resolved (Sampling.resolve)")
         return {"greedy": self.greedy, "top_k": self.top_k or None, "temperature": self.temperature,
                 "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast}
 
-    def conditions(self, encoder, texts, repeat: int = 1) -> dict:
-        """``{"cond": (B, dim), "negative": (B, dim) or None}`` float32 for ``parco.sampling.sample``: the encoded
-        ``texts``, each row ``repeat`` times, and with a contrast other than 0 the encoded left-right mirror images
-        (only those that differ from their prompt are encoded again)."""
+    def conditions(self, encoder, texts, repeat: int = 1, pairs: tuple = ()) -> dict:
+        """``{"cond": (B, dim), "negative": (B, dim) or None, "coupling": Coupling or None}`` for
+        ``parco.sampling.sample``: the encoded ``texts`` (float32), each row ``repeat`` times; with a contrast other
+        than 0 the encoded left-right mirror images (only those that differ from their prompt are encoded again);
+        with a mirror scale other than 0 (categorical sampling) the paired arm draws of the prompts that
+        ``parco.text.arms_mirrored`` picks, from the checkpoint's mirror ``pairs`` (``parco.mirror.pairs_of``; a
+        one-line error when it has none)."""
         import torch
 
+        from parco.mirror import coupling
         from parco.text import swap_left_right
 
         texts = list(texts)
@@ -234,7 +257,11 @@ class Sampling:
                 negative[changed] = torch.as_tensor(encoder.encode([mirrored[i] for i in changed]),
                                                     dtype=torch.float32)
             negative = negative.repeat_interleave(repeat, 0)
-        return {"cond": cond.repeat_interleave(repeat, 0), "negative": negative}
+        try:
+            paired = coupling(pairs, texts, self.mirror, repeat) if self.mirror and not self.greedy else None
+        except ParcoError as exc:
+            raise PromptError(str(exc)) from None
+        return {"cond": cond.repeat_interleave(repeat, 0), "negative": negative, "coupling": paired}
 
     def label(self) -> str:
         """What differs from the official sampler, e.g. "guidance 3, stop mean, top-k 10" ("" when nothing; top-k and
@@ -244,6 +271,7 @@ class Sampling:
                  f"stop {self.stop}" if self.stop not in (None, DEFAULT_STOP) else "",
                  f"top-k {self.top_k}" if self.top_k and draws else "",
                  f"side contrast {self.contrast:g}" if self.contrast else "",
+                 f"mirror arms {self.mirror:g}" if self.mirror and draws else "",
                  f"temperature {self.temperature:g}" if self.temperature != 1.0 and draws else ""]
         return ", ".join(p for p in parts if p)
 
@@ -263,7 +291,7 @@ class Generation:
     timings: dict[str, float] = field(default_factory=dict)
     candidate: int | None = None   # index of the kept sample when several were ranked (``parco generate --candidates``)
     match: list | None = None      # every candidate's text match then (``parco.pipeline.candidate_match``)
-    sampling: "Sampling | None" = None   # the resolved sampling used (without side contrast for a precomputed cond)
+    sampling: "Sampling | None" = None   # the resolved sampling used (no contrast or mirror for a precomputed cond)
 
 
 class TextToMotion:
@@ -278,6 +306,9 @@ class TextToMotion:
         self.dataset = ckpt.dataset
         self.fps = FPS.get(self.dataset, 20.0)
         self._encoder = encoder
+        from parco.mirror import pairs_of
+
+        self.pairs = pairs_of(ckpt.extra_tensors, self.transformer.part_names)   # mirror tables (parco.mirror)
 
     @property
     def cond_dim(self) -> int:
@@ -296,7 +327,7 @@ class TextToMotion:
 
     def conditions(self, text: str, how: Sampling, repeat: int = 1) -> dict:
         """``Sampling.conditions`` of one prompt with this checkpoint's encoder, its size checked."""
-        out = how.conditions(self.encoder, [text], repeat)
+        out = how.conditions(self.encoder, [text], repeat, self.pairs)
         if out["cond"].shape[1] != self.cond_dim:
             raise ParcoError(f"text encoder gives {out['cond'].shape[1]} values, the transformer expects "
                              f"{self.cond_dim}")
@@ -316,7 +347,8 @@ class TextToMotion:
                       sampling: Sampling | None = None) -> Generation:
         """One sample of ``text`` (or of the condition vector ``cond``, the text then only labels it) with
         tokens, seed and a timing split. ``sampling``: how (None fields, or None: the checkpoint's recommendation;
-        ``TextToMotion.sampling``); a precomputed ``cond`` samples without side contrast (it needs the prompt)."""
+        ``TextToMotion.sampling``); a precomputed ``cond`` samples without side contrast or mirror coupling (they
+        need the prompt)."""
         import torch
 
         text, warning = clean_prompt(text) if cond is None else (str(text or ""), None)
@@ -331,7 +363,8 @@ class TextToMotion:
             cond = torch.as_tensor(np.asarray(cond, np.float32)).reshape(1, -1)
             if cond.shape[1] != self.cond_dim:
                 raise PromptError(f"text feature has {cond.shape[1]} values; this checkpoint expects {self.cond_dim}")
-            how, conds = dataclasses.replace(how, contrast=0.0), {"cond": cond, "negative": None}
+            how = dataclasses.replace(how, contrast=0.0, mirror=0.0)
+            conds = {"cond": cond, "negative": None, "coupling": None}
         timings["encode_text_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         res, seed = self._sample(conds, n_tok, how, seed)

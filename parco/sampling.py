@@ -27,6 +27,15 @@ runs under ``no_grad`` and honours the model's train/eval state (the official de
 samples in train() mode with dropout on; with a KV cache the dropout masks of cached
 positions are drawn once rather than once per pass).
 
+**Paired draws** (``coupling``, not in the paper; categorical only): every part normally draws its code
+on its own at each step, so two arms that should move as mirror images ("waves both hands") pick their
+phase independently and drift apart. A :class:`Coupling` names sample rows and part pairs ``(a, b)`` with a
+``(K, K)`` kernel ``W`` (``W[i, j]`` large when code ``j`` of part ``b`` is the mirror image of code ``i`` of
+part ``a``; ``parco.mirror``). In those rows the pair's codes are drawn jointly among each part's ``top_k``
+candidates (``MIRROR_CANDIDATES`` when sampling from every id) with probability
+``p_a(i) p_b(j) (1 + scale W[i, j])``: independent where the kernel says nothing, mirror pairs favoured
+where both parts find them plausible.
+
 **Decoding plan.** The sampler does not call the modules: a :class:`DecodePlan` reads
 the weights of ``model.parts`` once and runs each step as plain functional ops. In fp32
 and bf16 the plan stacks the six parts' same-shaped weights of every layer once into
@@ -120,6 +129,19 @@ BACKEND_ENV = "PARCO_SAMPLER_BACKEND"   # "native" (default: where the kernels b
 # step is compute-bound there, and oneDNN's AMX kernels beat vdpbf16ps, which does no more multiply-adds
 # per cycle than fp32 FMAs on these CPUs (paper preset, B = 32, loaded machine: 0.43 vs 0.53 s/motion)
 NATIVE_BF16_MAX_ROWS = 16
+
+
+MIRROR_CANDIDATES = 16   # candidates per part of a paired draw when sampling from every id (no top-k)
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """Paired draws (module doc): ``rows (B,)`` bool, the samples whose ``pairs`` are drawn jointly;
+    ``pairs``: ``(part index a, part index b, W (K, K) float32 >= 0)``; ``scale`` >= 0 (0 = independent)."""
+
+    rows: torch.Tensor
+    pairs: tuple
+    scale: float
 
 
 @dataclass
@@ -661,13 +683,36 @@ def decode_plan(model: ParCoTransformer, precision: str = "fp32", backend: str |
 
 
 def _choose(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: float,
-            generator: torch.Generator | None) -> torch.Tensor:
-    """``(B, P, K+1)`` logits -> ``(B, P)`` ids."""
+            generator: torch.Generator | None, couple: tuple | None = None) -> torch.Tensor:
+    """``(B, P, K+1)`` logits -> ``(B, P)`` ids. ``couple``: ``(rows (B,) bool, pairs, scale)`` of a
+    :class:`Coupling` for these rows; their pairs are then drawn again jointly (``_paired``)."""
     if greedy:
         return logits.argmax(dim=-1)
     z = _tempered(logits, top_k, temperature)
     probs = torch.softmax(z, dim=-1).reshape(-1, z.shape[-1])
-    return torch.multinomial(probs, 1, generator=generator).view(z.shape[:-1])
+    tok = torch.multinomial(probs, 1, generator=generator).view(z.shape[:-1])
+    if couple is not None and bool(couple[0].any()):
+        _paired(z, tok, *couple, top_k or MIRROR_CANDIDATES, generator)
+    return tok
+
+
+def _paired(z: torch.Tensor, tok: torch.Tensor, rows: torch.Tensor, pairs, scale: float, n: int,
+            generator: torch.Generator | None) -> None:
+    """In place: ``tok[rows, a]`` and ``tok[rows, b]`` of every pair drawn from ``p_a(i) p_b(j) (1 + scale W[i, j])``
+    over each part's ``n`` most likely ids of the tempered logits ``z`` (ids past the codebook: End, Pad, have
+    no kernel entry, W = 0)."""
+    zr = z[rows]
+    for a, b, w in pairs:
+        va, ia = torch.topk(zr[:, a], min(n, z.shape[-1]), dim=-1)          # (R, n) each, -inf past top-k
+        vb, ib = torch.topk(zr[:, b], min(n, z.shape[-1]), dim=-1)
+        k = w.shape[0]
+        wij = w[ia.clamp(max=k - 1)[:, :, None], ib.clamp(max=k - 1)[:, None, :]]
+        wij = wij * ((ia < k)[:, :, None] & (ib < k)[:, None, :])
+        joint = torch.softmax(va, -1)[:, :, None] * torch.softmax(vb, -1)[:, None, :] * (1 + scale * wij)
+        pick = torch.multinomial(joint.reshape(len(joint), -1), 1, generator=generator)[:, 0]
+        m = ia.shape[1]
+        tok[rows, a] = ia.gather(1, (pick // m)[:, None])[:, 0]
+        tok[rows, b] = ib.gather(1, (pick % m)[:, None])[:, 0]
 
 
 def _tempered(logits: torch.Tensor, top_k: int | None, temperature: float) -> torch.Tensor:
@@ -685,7 +730,7 @@ def _tempered(logits: torch.Tensor, top_k: int | None, temperature: float) -> to
 
 
 def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, temperature: float,
-                      generator: torch.Generator | None, end: int) -> torch.Tensor:
+                      generator: torch.Generator | None, end: int, couple: tuple | None = None) -> torch.Tensor:
     """The opt-in ``stop="mean"`` rule: one End decision per sample and step; ``(B, P)`` ids, all End or none.
 
     ``q`` = each part's distribution as the official rule would draw from it (temperature, top-k;
@@ -705,7 +750,7 @@ def _choose_mean_stop(logits: torch.Tensor, greedy: bool, top_k: int | None, tem
     else:
         e = torch.softmax(_tempered(logits, top_k, temperature), dim=-1)[..., end].mean(dim=1)
         stop = torch.rand(e.shape, generator=generator, device=e.device) < e
-        tok = _choose(codes, False, top_k, temperature, generator)
+        tok = _choose(codes, False, top_k, temperature, generator, couple)
     return tok.masked_fill(stop[:, None], end)
 
 
@@ -715,7 +760,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
            draft: str | None = None, draft_tokens: int = 16, stop: str = "any",
            backend: str | None = None, guidance: float = 1.0, negative: torch.Tensor | None = None,
-           contrast: float = 0.0) -> SampleResult:
+           contrast: float = 0.0, coupling: Coupling | None = None) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -738,6 +783,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     is pushed away from what the negative condition asks for; a row whose negative equals its condition is
     unchanged and runs no extra row. ``parco.model_zoo`` passes the left-right mirrored prompt ("side
     contrast"). One more row per sample whose negative differs.
+    ``coupling``: paired draws (a :class:`Coupling` over the ``B`` samples; module doc), categorical sampling only;
+    a coupling with no rows, or scale 0, draws exactly what ``None`` draws.
     """
     cfg = model.cfg
     if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
@@ -751,6 +798,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         raise ValueError(f"stop must be 'any' or 'mean' (and 'any' with draft), got {stop!r}")
     if cond.ndim != 2 or cond.shape[1] != cfg.cond_dim:
         raise ValueError(f"cond must be (B, {cfg.cond_dim}), got {tuple(cond.shape)}")
+    couple = _check_coupling(coupling, cond.shape[0], cfg, greedy or draft is not None)
     if not 0 <= max_tokens <= cfg.max_tokens:
         raise ValueError(f"max_tokens must be in 0..{cfg.max_tokens}, got {max_tokens}")
     if not 0 <= min_tokens <= max_tokens:
@@ -766,11 +814,34 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         has = (negative != cond).any(dim=1) if contrast else None
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
                        return_logits, precision, stop, backend, guidance, negative, contrast,
-                       has if has is not None and bool(has.any()) else None)
+                       has if has is not None and bool(has.any()) else None, couple)
+
+
+def _check_coupling(coupling: Coupling | None, batch: int, cfg, greedy: bool) -> tuple | None:
+    """``(rows, pairs, scale)`` of a coupling that draws anything (None for none, no rows or scale 0), checked."""
+    if coupling is None:
+        return None
+    rows = coupling.rows
+    if not isinstance(rows, torch.Tensor) or rows.dtype != torch.bool or tuple(rows.shape) != (batch,):
+        raise ValueError(f"coupling.rows must be a ({batch},) bool tensor, got {getattr(rows, 'shape', rows)!r}")
+    if not guidance_ok(coupling.scale):
+        raise ValueError(f"coupling.scale must be a finite number >= 0, got {coupling.scale!r}")
+    for a, b, w in coupling.pairs:
+        if not (0 <= a < cfg.n_parts and 0 <= b < cfg.n_parts and a != b):
+            raise ValueError(f"coupling pair ({a}, {b}) must name two different parts of 0..{cfg.n_parts - 1}")
+        if tuple(w.shape) != (cfg.codebook_size, cfg.codebook_size) or bool((w < 0).any()):
+            raise ValueError(f"coupling kernel of pair ({a}, {b}) must be ({cfg.codebook_size}, "
+                             f"{cfg.codebook_size}) and >= 0, got {tuple(w.shape)}")
+    if not coupling.scale or not coupling.pairs or not bool(rows.any()):
+        return None
+    if greedy:
+        raise ValueError("coupling (paired draws) is for categorical sampling; greedy decoding takes each "
+                         "part's argmax")
+    return rows, tuple((a, b, w.float()) for a, b, w in coupling.pairs), float(coupling.scale)
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None):
+            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None, couple=None):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
@@ -808,8 +879,11 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             kept[active, :, k] = logits
         if k < min_tokens:
             logits[..., cfg.end_id] = float("-inf")
-        tok = _choose(logits, greedy, top_k, temperature, generator) if stop == "any" or k < min_tokens else \
-            _choose_mean_stop(logits, greedy, top_k, temperature, generator, cfg.end_id)  # same while End is masked
+        pair = None if couple is None else (couple[0][active], *couple[1:])   # the running samples' rows
+        if stop == "any" or k < min_tokens:       # both rules draw the same while End is masked
+            tok = _choose(logits, greedy, top_k, temperature, generator, pair)
+        else:
+            tok = _choose_mean_stop(logits, greedy, top_k, temperature, generator, cfg.end_id, pair)
         ended = (tok == cfg.end_id).any(dim=1)
         lengths[active[ended]] = k
         live = ~ended
@@ -935,6 +1009,7 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
             stats["proposed"] += len(proposals)
 
 
-__all__ = ["sample", "SampleResult", "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "draft_stats",
+__all__ = ["sample", "SampleResult", "Coupling", "MIRROR_CANDIDATES",
+           "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "draft_stats",
            "PRECISIONS",
            "BACKENDS", "BACKEND_ENV", "OFFICIAL_EMPTY_CODE"]

@@ -151,6 +151,14 @@ def bilateral_mask(clause: str) -> np.ndarray:
     return out
 
 
+def arms_mirrored(text: str) -> bool:
+    """Whether every clause of ``text`` that gives the arms something to do gives it to both ("waves both hands",
+    "claps", "swings his arms") and at least one does: the prompts whose arms ``parco.mirror`` draws as mirror
+    images. A prompt that also names one arm ("raises the left arm, then claps") is not one."""
+    arms = [mask[:2] for _, mask in side_clauses(text, bilateral=True) if mask[:2].any()]
+    return bool(arms) and all(m.all() for m in arms)
+
+
 # phase boundaries: sequencing words (with a leading "and" or comma), ";" and a "." that ends a sentence
 # ("1.5 m" and "next to" are no boundaries)
 _PHASE = re.compile(r"(?:\band\s+|,\s*)?\b(?:and then|then|after that|afterwards|finally)\b|\bnext\b(?!\s+to\b)"

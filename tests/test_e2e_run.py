@@ -93,6 +93,22 @@ def test_guidance_on_a_model_without_null_conditions_fails_before_the_run_direct
     assert "--cond-drop" in err and len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
 
 
+def test_mirror_coupling_on_a_model_without_a_mirror_table_fails_before_the_run_directory_exists(tmp_path, capsys):
+    from parco.cli import main
+    from parco.model_zoo import DEFAULT_DIR
+
+    meta = json.loads((DEFAULT_DIR / "config.json").read_text())
+    for key in ("mirror", "mirror_table"):
+        meta["extra"].pop(key, None)
+    (tmp_path / "ck").mkdir()
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(meta))
+    argv = ["run", "a person claps", "--out", str(tmp_path / "r"), "--stream", "none", "--checkpoint",
+            str(tmp_path / "ck"), "--mirror-arms", "50"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "parco train mirror" in err and len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize("text,argv,needle", [("   ", [], "prompt is empty"),
                                               ("a person walks", ["--length", "0.5"], "outside 1-10 s"),
                                               ("a person walks", ["--length", "nan"], "outside 1-10 s"),

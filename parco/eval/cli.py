@@ -178,7 +178,8 @@ def sampling_note(bundle, sampling, name) -> str | None:
     official, recommended = [], []
     for key, said, flag in (("guidance", "guidance 1", "--guidance {:g}"), ("stop", "stop rule any", "--stop {}"),
                             ("top_k", "every id (no top-k)", "--top-k {}"),
-                            ("contrast", "no side contrast", "--side-contrast {:g}")):
+                            ("contrast", "no side contrast", "--side-contrast {:g}"),
+                            ("mirror", "no mirror coupling", "--mirror-arms {:g}")):
         if getattr(sampling, key) is None and getattr(rec, key) != OFFICIAL_SAMPLING[key]:
             official.append(said)
             recommended.append(flag.format(getattr(rec, key)))

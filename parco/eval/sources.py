@@ -92,6 +92,9 @@ class CheckpointGenerator(_BundleMixin):
         # "any", guidance 1) or, with official=False, the checkpoint's recommendation (what parco run samples with).
         # Guidance other than 1 is refused for a model trained without null conditions.
         self.sampling = (sampling or Sampling()).resolve(bundle.extra, "the evaluated checkpoint", official=official)
+        from parco.mirror import pairs_of
+
+        self.pairs = pairs_of(bundle.extra_tensors, self.trans.part_names)   # mirror tables (parco.mirror)
 
     @torch.no_grad()
     def generate(self, texts: Sequence[str], rng: np.random.Generator, tokens: int | None = None) -> list[np.ndarray]:
@@ -110,7 +113,7 @@ class CheckpointGenerator(_BundleMixin):
         (rows in text order), categorical draws seeded from ``rng``; ``tokens``: a fixed length in tokens."""
         from parco.sampling import sample
 
-        conds = self.sampling.conditions(self.encoder, texts, repeat)
+        conds = self.sampling.conditions(self.encoder, texts, repeat, self.pairs)
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         fixed = {} if tokens is None else {"min_tokens": int(tokens), "max_tokens": int(tokens)}
         return sample(self.trans, **conds, generator=gen, **self.sampling.options(), **fixed)

@@ -1,4 +1,5 @@
-"""``parco train vq | tokenize | t2m``: the three training stages.
+"""``parco train vq | tokenize | t2m``: the three training stages; ``parco train mirror``: a checkpoint's mirror
+table (``parco.mirror``), counted from the data after stage 1.
 
 Defaults are the official recipe (reference §3.5, §4.5); ``--preset tiny``/``small``
 and fewer ``--iters`` make CPU runs feasible. Multi-GPU: run the same command under
@@ -70,6 +71,14 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     tok.add_argument("--threads", type=int, default=None, help="torch CPU threads (use 1 on a shared CPU)")
     tok.add_argument("--no-progress", dest="progress", action="store_false")
 
+    mir = sub.add_parser("mirror", help="count the mirror table of a checkpoint's arm codebooks (parco.mirror)")
+    mir.add_argument("--data", required=True, help="dataset folder with mirrored clips (NAME and MNAME)")
+    mir.add_argument("--checkpoint", required=True, help="checkpoint directory with the VQ-VAE (e.g. RUN/best)")
+    mir.add_argument("--out", default=None, help="write the checkpoint with its table here (default: in place)")
+    mir.add_argument("--split", default="train")
+    mir.add_argument("--threads", type=int, default=None, help="torch CPU threads (use 1 on a shared CPU)")
+    mir.add_argument("--no-progress", dest="progress", action="store_false")
+
     t2m = sub.add_parser("t2m", help="train the part-coordinated transformer")
     t2m.add_argument("--data", required=True)
     t2m.add_argument("--vq", required=True, help="VQ checkpoint directory")
@@ -132,6 +141,16 @@ def main(args: argparse.Namespace) -> int:
 
         out = train_vq(VQTrainConfig(**_fields(VQTrainConfig, args)), resume=args.resume)
         print(f"VQ run written to {out} (checkpoints {out}/best, {out}/last; metrics {out}/val.csv)")
+    elif args.stage == "mirror":
+        import torch
+
+        from parco.mirror import build_table
+
+        if args.threads:
+            torch.set_num_threads(int(args.threads))
+        info = build_table(args.data, args.checkpoint, args.out, args.split, args.progress)
+        print(f"mirror table of {info['pairs']} clip pairs ({info['steps']} steps; the most frequent left code of a "
+              f"right code agrees on {info['agreement']:.0%} of them) written to {args.out or args.checkpoint}")
     elif args.stage == "tokenize":
         from parco.train.tokenize import TokenizeConfig, tokenize
 

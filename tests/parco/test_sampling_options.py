@@ -14,20 +14,24 @@ from parco.sampling import sample
 from test_model_sampling import COND, model  # noqa: F401  (the sharp-logit tiny model fixture)
 
 # the shape of a shipped record
-SHIPPED = {"guidance": 3.0, "stop": "mean", "top_k": 5, "contrast": 0.5, "cond_drop": 0.1}
+SHIPPED = {"guidance": 3.0, "stop": "mean", "top_k": 5, "contrast": 0.5, "mirror": 100.0, "cond_drop": 0.1,
+           "mirror_table": {"data": "corpus", "split": "train", "clip_pairs": 10}}
+OFF = {"top_k": 0, "stop": "any", "guidance": 1.0, "contrast": 0.0, "mirror": 0.0}   # the official sampler
 
 
 def test_none_fields_take_the_checkpoints_recommendation_or_the_official_values():
-    assert Sampling().resolve(SHIPPED) == Sampling(top_k=5, stop="mean", guidance=3.0, contrast=0.5)
-    assert Sampling().resolve(SHIPPED, official=True) == Sampling(top_k=0, stop="any", guidance=1.0, contrast=0.0)
-    assert Sampling().resolve({}) == Sampling(top_k=0, stop="any", guidance=1.0, contrast=0.0)   # naming none
-    given = Sampling(top_k=0, stop="any", guidance=2.0, temperature=0.9, contrast=0.0)
+    assert Sampling().resolve(SHIPPED) == Sampling(top_k=5, stop="mean", guidance=3.0, contrast=0.5, mirror=100.0)
+    assert Sampling().resolve(SHIPPED, official=True) == Sampling(**OFF)
+    assert Sampling().resolve({}) == Sampling(**OFF)   # naming none
+    given = Sampling(top_k=0, stop="any", guidance=2.0, temperature=0.9, contrast=0.0, mirror=0.0)
     assert given.resolve(SHIPPED) == given == given.resolve(SHIPPED, official=True)   # what is given wins
-    assert Sampling(top_k=7).resolve(SHIPPED) == Sampling(top_k=7, stop="mean", guidance=3.0, contrast=0.5)
+    assert Sampling(top_k=7).resolve(SHIPPED) == Sampling(top_k=7, stop="mean", guidance=3.0, contrast=0.5,
+                                                          mirror=100.0)
     assert Sampling(greedy=True).resolve(SHIPPED).greedy
-    numpy = Sampling(top_k=np.int64(3), guidance=np.float32(2.0), contrast=np.float64(1)).resolve(SHIPPED)
-    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0, contrast=1.0) and type(numpy.top_k) is int
-    assert type(numpy.contrast) is float
+    numpy = Sampling(top_k=np.int64(3), guidance=np.float32(2.0), contrast=np.float64(1),
+                     mirror=np.float32(4)).resolve(SHIPPED)
+    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0, contrast=1.0, mirror=4.0) and type(numpy.top_k) is int
+    assert type(numpy.contrast) is float and type(numpy.mirror) is float
 
 
 def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
@@ -44,6 +48,7 @@ def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
     ({"temperature": "hot"}, "--temperature"), ({"stop": "first"}, "--stop"),
     ({"guidance": -1.0}, "--guidance"), ({"guidance": math.inf}, "--guidance"),
     ({"contrast": -0.1}, "--side-contrast"), ({"contrast": math.nan}, "--side-contrast"),
+    ({"mirror": -1.0}, "--mirror-arms"), ({"mirror": math.inf}, "--mirror-arms"),
 ])
 def test_bad_values_are_one_line_errors_naming_the_flag(kwargs, flag):
     with pytest.raises(PromptError, match=flag) as info:
@@ -57,6 +62,8 @@ def test_bad_values_are_one_line_errors_naming_the_flag(kwargs, flag):
                                            ({"contrast": -1}, r'extra\["contrast"\] is -1'),
                                            ({"contrast": "1"}, r'extra\["contrast"\] is \'1\''),
                                            ({"contrast": True}, r'extra\["contrast"\] is True'),
+                                           ({"mirror": -2}, r'extra\["mirror"\] is -2'),
+                                           ({"mirror": True}, r'extra\["mirror"\] is True'),
                                            ({"contrast": math.inf}, r'extra\["contrast"\] is inf')])
 def test_an_unusable_recommendation_is_refused(extra, needle):
     with pytest.raises(PromptError, match=needle):
@@ -73,7 +80,7 @@ def test_options_are_the_samplers_keywords_of_a_resolved_value_only():
 
 def test_label_names_what_differs_from_the_official_sampler():
     assert Sampling().resolve({}).label() == ""
-    assert Sampling().resolve(SHIPPED).label() == "guidance 3, stop mean, top-k 5, side contrast 0.5"
+    assert Sampling().resolve(SHIPPED).label() == "guidance 3, stop mean, top-k 5, side contrast 0.5, mirror arms 100"
     assert Sampling(temperature=0.9).resolve({}).label() == "temperature 0.9"
     assert Sampling(greedy=True, temperature=0.9).resolve(SHIPPED).label() == "guidance 3, stop mean, side contrast 0.5"
 
@@ -83,8 +90,8 @@ def test_flags_round_trip_through_the_shared_parser():
     add_sampling_arguments(p)
     assert Sampling.from_args(p.parse_args([])) == Sampling()
     got = Sampling.from_args(p.parse_args(["--top-k", "0", "--stop", "any", "--guidance", "2", "--temperature", "0.8",
-                                           "--greedy", "--side-contrast", "0.25"]))
-    assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0, contrast=0.25)
+                                           "--greedy", "--side-contrast", "0.25", "--mirror-arms", "7"]))
+    assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0, contrast=0.25, mirror=7.0)
     with pytest.raises(PromptError, match="--top-k"):
         Sampling.from_args(p.parse_args(["--top-k", "-2"]))
 
