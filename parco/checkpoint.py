@@ -8,7 +8,7 @@ Layout (schema ``ParcoCheckpoint/2``)::
     DIR/vqvae.safetensors        ParCoVQVAE state dict (includes the codebook buffers)
     DIR/transformer.safetensors  ParCoTransformer state dict
     DIR/stats.safetensors        mean, std (D,) float32: the normalisation statistics
-    DIR/extra.safetensors        optional caller tensors (e.g. optimiser state, flattened)
+    DIR/extra.safetensors        optional caller tensors (e.g. the arms' mirror table, ``parco.mirror``)
 
 A model's weights may be stored as float16 (``save_checkpoint(..., half=("transformer",))``, listed
 under ``"half"`` in config.json); they load into the float32 model (``load_state_dict`` casts).

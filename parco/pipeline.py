@@ -241,13 +241,31 @@ def cleanup(motion, robot="default", *, cfg=None):
     return clean_foot_contacts(motion, cfg or cleanup_config(robot))
 
 
-def retarget(motion, robot="default", *, balance: bool = True, keep_going: bool = False, gait: str = "dynamic"):
+def retarget(motion, robot="default", *, balance: bool = True, keep_going: bool = False, gait: str = "dynamic",
+             retime: float | None = None):
     """``HumanMotion`` → (``JointTrajectory``, quality summary dict) on ``robot``.  ``gait``: the
     balance mode's plan for a clip with steps, "dynamic" (human pace) or "static" (the slow
-    fallback); the summary's ``gait_plan`` says which one was used (None: no steps)."""
+    fallback); the summary's ``gait_plan`` says which one was used (None: no steps).  ``retime``: slow
+    the whole motion by this factor instead (``retarget_motion``'s; ``REACH_RETIME``)."""
     from retarget.api import retarget_motion
 
-    return retarget_motion(motion, _robot(robot), balance=balance, keep_going=keep_going, gait=gait)
+    return retarget_motion(motion, _robot(robot), balance=balance, keep_going=keep_going, gait=gait, retime=retime)
+
+
+# ``run``'s last fallback: a candidate whose retarget has a frame out of the robot's reach at the human's pace is
+# re-planned once slowed this much. The servos' speed bound is what puts it out of reach when the human moves fast:
+# "a man raises both arms" (seed 0, both arms drawn as mirror images) has frame 6 at 0.103 m RMS keypoint error
+# (limit 0.10) and its wrists 0.24 m behind (95th percentile) at human pace; slowed x2 it passes with them 0.115 m
+# behind, x3 0.077 m (session 17).
+REACH_RETIME = 3.0
+
+
+def out_of_reach(exc: BaseException) -> bool:
+    """Whether a failed stage's cause is a retarget frame out of reach (``IKFailed`` "unreachable")."""
+    from retarget.solver import IKFailed
+
+    cause = exc.__cause__ if not isinstance(exc, IKFailed) else exc
+    return isinstance(cause, IKFailed) and cause.status == "unreachable"
 
 
 def needs_static_fallback(summary: dict, report) -> bool:
@@ -311,10 +329,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     ranks them (``rank_candidates`` with the text match) and keeps the first (its raw form is
     ``motion_raw.npz``); when it fails ``retarget`` or ``check``, the next of that ranking replaces it,
     files included, until one passes: first every candidate on the dynamic gait (human pace), then the
-    slow static gait of those whose dynamic plan failed the check, in ranking order (``StageFailed``
+    slow static gait of those whose dynamic plan failed the check and the whole motion slowed ``REACH_RETIME``
+    times of those whose retarget had a frame out of reach, in ranking order (``StageFailed``
     when none passes; ``RunResult.candidates`` and ``report.json`` ``extra.candidate`` say which was
     used and why the attempts before failed; ``force`` keeps the first).  A single sample re-plans on
-    the static gait at once.  Default ``RUN_CANDIDATES`` with the cleanup, 1 without.
+    the static gait, or slowed, at once.  Default ``RUN_CANDIDATES`` with the cleanup, 1 without.
     ``sampling``: as for ``generate``."""
     if candidates is None:
         candidates = RUN_CANDIDATES if clean_feet else 1
@@ -430,12 +449,13 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         result.cleanup = rep.to_dict()
         return cleaned, f"{rep.summary()} -> {write_motion(cleaned)}", True
 
-    # the current attempt: gait, fallback_from (the dynamic verdict a static plan replaces), static_from (set by
-    # a failed dynamic check), replan (re-plan static at once), summary, report
-    plan: dict = {"gait": "dynamic", "fallback_from": None, "static_from": None, "replan": True}
+    # the current attempt: gait, retime (None: the plan's own; REACH_RETIME: slowed for reach), fallback_from (the
+    # dynamic verdict a static plan replaces), static_from (set by a failed dynamic check), replan (re-plan static at
+    # once), summary, report
+    plan: dict = {"gait": "dynamic", "retime": None, "fallback_from": None, "static_from": None, "replan": True}
 
     def do_retarget():
-        traj, quality = retarget(motion, robot_spec, balance=balance, gait=plan["gait"])
+        traj, quality = retarget(motion, robot_spec, balance=balance, gait=plan["gait"], retime=plan["retime"])
         plan["summary"] = quality
         path = out / "traj.npz"
         traj.save(path)
@@ -447,6 +467,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         mode = quality.get("mode", "?") + (f", {gait} gait" if gait else "")
         if gait and plan["fallback_from"]:
             mode += " (fallback)"
+        if plan["retime"]:
+            mode += f", slowed x{plan['retime']:g} to stay within reach"
         parts = [f"{traj.n_frames} frames on {traj.robot} ({mode})"]
         pose = q.get("pose_error_mm", {}).get("median")
         if balance and isinstance(pose, (int, float)):     # the path is re-planned: the pose is what is judged
@@ -509,14 +531,14 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
         rate_s = f" at {rate:.0f} Hz" if isinstance(rate, (int, float)) else ""
         return summary, f"{cycles} cycles to {port}{rate_s} -> {path}", not summary.get("errors")
 
-    def attempt(static_from: dict | None = None, replan: bool = True):
+    def attempt(static_from: dict | None = None, replan: bool = True, retime: float | None = None):
         """Retarget and check the current motion; StageFailed when it fails.  On the dynamic gait by default, and
         with ``replan`` a failed dynamic plan is re-planned once on the static gait; ``static_from`` (the dynamic
-        attempt's verdict): on the static gait only.  ``plan["static_from"]`` is set when the dynamic plan failed
-        the check (the static gait may pass)."""
+        attempt's verdict): on the static gait only; ``retime``: the whole motion slowed that much.
+        ``plan["static_from"]`` is set when the dynamic plan failed the check (the static gait may pass)."""
         nonlocal traj, report
         plan.update(gait="static" if static_from else "dynamic", fallback_from=static_from, report=None,
-                    static_from=None, replan=replan)
+                    static_from=None, replan=replan, retime=retime)
         traj = stage("retarget", do_retarget)
         report = stage("check", do_check)
         if replan and plan["static_from"] is not None:   # once
@@ -531,16 +553,24 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
     if clean_feet:
         motion = stage("cleanup", do_cleanup)
     if not ranking:
-        traj, report = attempt()
+        try:
+            traj, report = attempt()
+        except StageFailed as exc:
+            if force or not out_of_reach(exc):
+                raise
+            say(f"  retarget out of reach at the human's pace -> re-planning slowed x{REACH_RETIME:g}")
+            traj, report = attempt(replan=False, retime=REACH_RETIME)
     else:
         # the dynamic gait of every candidate in ranking order first, then the slow static gait of those whose
-        # dynamic plan failed the check, in the same order (not with --force: the first candidate only)
+        # dynamic plan failed the check and the slowed motion of those out of reach, in the same order (not with
+        # --force: the first candidate only)
         order = ranking["r"].order
         result.candidates = {"used": order[0], "of": candidates, "order": list(order), "tried": []}
-        queue = [(i, None) for i in order]         # (candidate, its failed dynamic attempt when on the static gait)
+        # (candidate, its failed dynamic attempt when on the static gait, the retime factor when slowed for reach)
+        queue: list = [(i, None, None) for i in order]
         n = 0
         while True:
-            i, static_from = queue[n]
+            i, static_from, retime = queue[n]
             rank = order.index(i) + 1
             if n:
                 motion, rep = ranking["r"].cleaned[i]
@@ -549,11 +579,14 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
                 if static_from:
                     say(f"  static    candidate {i} of {candidates} (rank {rank}), {motion.n_frames} frames, on the "
                         f"static gait (its dynamic plan failed): {rep.summary()} -> {path}")
+                elif retime:
+                    say(f"  slowed    candidate {i} of {candidates} (rank {rank}), {motion.n_frames} frames, slowed "
+                        f"x{retime:g} (out of reach at the human's pace): {rep.summary()} -> {path}")
                 else:
                     say(f"  next      candidate {i} of {candidates} (rank {rank}), {motion.n_frames} frames: "
                         f"{rep.summary()} -> {path}")
             try:
-                traj, report = attempt(static_from, replan=False)
+                traj, report = attempt(static_from, replan=False, retime=retime)
                 break
             except StageFailed as exc:
                 if force:       # --force keeps the first candidate: no next one after any failure
@@ -561,16 +594,21 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
                 checked = exc.stage == "check" and plan.get("report") is not None
                 why = plan["report"].reason if checked else exc.message
                 result.candidates["tried"].append({"candidate": i, "gait": plan["gait"], "stage": exc.stage,
-                                                   "reason": why})
+                                                   "reason": why, **({"retime": retime} if retime else {})})
                 if plan["static_from"] is not None:
-                    queue.append((i, plan["static_from"]))
+                    queue.append((i, plan["static_from"], None))
+                elif retime is None and out_of_reach(exc):
+                    queue.append((i, None, REACH_RETIME))
                 n += 1
                 if n == len(queue):
-                    tried = "; ".join(f"{t['candidate']} ({t['gait']} gait, {t['stage']}: "
-                                      f"{_first_clause(t['reason'])})" for t in result.candidates["tried"])
+                    tried = "; ".join(f"{t['candidate']} ({t['gait']} gait"
+                                      + (f" slowed x{t['retime']:g}" if t.get("retime") else "")
+                                      + f", {t['stage']}: {_first_clause(t['reason'])})"
+                                      for t in result.candidates["tried"])
                     raise StageFailed(exc.stage, f"all {candidates} candidates failed, in the order tried: {tried}; "
                                       f"the out dir holds candidate {i}'s contracts", out) from exc
-                nxt = f"candidate {queue[n][0]} on the static gait" if queue[n][1] else "the next in the ranking"
+                nxt = (f"candidate {queue[n][0]} on the static gait" if queue[n][1] else
+                       f"candidate {queue[n][0]} slowed x{queue[n][2]:g}" if queue[n][2] else "the next in the ranking")
                 say(f"  candidate {i} failed the {exc.stage} stage on the {plan['gait']} gait; trying {nxt}")
         if len(result.candidates["tried"]):
             say(f"  candidate {result.candidates['used']} of {candidates} ({plan['gait']} gait) used after "

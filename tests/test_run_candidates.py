@@ -221,3 +221,61 @@ def test_a_flight_after_the_cleanup_costs_FLIGHT_COST():
     both = pipeline.rank_candidates([_flying(walk), _flying(_walk(2.0, 2))], match=[0.1, 0.9])
     assert all(both.flights)
     assert list(both.order) == pipeline.candidate_order([x - pipeline.FLIGHT_COST for x in both.scores], [0.1, 0.9])
+
+
+def _out_of_reach_at_human_pace(monkeypatch):
+    """Wrap the real retarget: at the plan's own pace (no ``retime``) every candidate has a frame out of reach, as
+    the fast two-arm raises of session 17 had; slowed, the real retarget runs. Returns the retime of each call."""
+    from retarget.solver import IKFailed
+
+    real, calls = pipeline.retarget, []
+
+    def retarget(motion, *a, retime=None, **k):
+        calls.append(retime)
+        if retime is None:
+            raise IKFailed(6, "unreachable", {"residual_m": 0.1031, "max_residual_m": 0.1})
+        return real(motion, *a, retime=retime, **k)
+
+    monkeypatch.setattr(pipeline, "retarget", retarget)
+    return calls
+
+
+def test_a_candidate_out_of_reach_at_the_human_pace_is_re_planned_slowed_after_every_candidate(tmp_path, pool,
+                                                                                                monkeypatch):
+    calls = _out_of_reach_at_human_pace(monkeypatch)
+    order = pipeline.rank_candidates(pool).order
+    lines = []
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=lines.append, candidates=2)
+    assert calls == [None, None, pipeline.REACH_RETIME]          # both at human pace first, then the first slowed
+    assert res.candidates["used"] == order[0]
+    assert [(t["candidate"], t["stage"]) for t in res.candidates["tried"]] == [(order[0], "retarget"),
+                                                                               (order[1], "retarget")]
+    text = "\n".join(lines)
+    assert f"trying candidate {order[0]} slowed x3" in text and f"slowed    candidate {order[0]} of 2 (rank 1)" in text
+    assert "slowed x3 to stay within reach" in text
+    report = _contracts_agree(tmp_path / "r", pool[order[0]].n_frames)
+    assert report["passed"] is True and report["extra"]["retarget"]["retime_factor"] == pipeline.REACH_RETIME
+    traj = JointTrajectory.load(tmp_path / "r" / "traj.npz")
+    assert traj.n_frames >= (pool[order[0]].n_frames - 1) * pipeline.REACH_RETIME     # (+ the frames to settle)
+
+
+def test_a_single_sample_out_of_reach_is_re_planned_slowed_at_once_and_other_failures_are_not(tmp_path, monkeypatch):
+    from retarget.errors import RetargetError
+
+    walk = _walk(1.5, 1)
+    monkeypatch.setattr(pipeline, "generate", lambda *a, **k: walk)
+    calls = _out_of_reach_at_human_pace(monkeypatch)
+    res = pipeline.run(TEXT, out_dir=tmp_path / "r", port=None, echo=None, candidates=1, clean_feet=False)
+    assert calls == [None, pipeline.REACH_RETIME] and res.candidates is None
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["passed"] is True and report["extra"]["retarget"]["retime_factor"] == pipeline.REACH_RETIME
+
+    def diverges(motion, *a, **k):
+        calls.append("diverged")
+        raise RetargetError("the IK diverged: forced by the test")
+
+    monkeypatch.setattr(pipeline, "retarget", diverges)
+    calls.clear()
+    with pytest.raises(pipeline.StageFailed):
+        pipeline.run(TEXT, out_dir=tmp_path / "r2", port=None, echo=None, candidates=1, clean_feet=False)
+    assert calls == ["diverged"]                                  # no slowed plan for another kind of failure

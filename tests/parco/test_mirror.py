@@ -228,3 +228,20 @@ def test_the_recommended_scale_is_used_unless_told_and_never_by_the_official_pro
             how.resolve(extra, "ck")
         assert "\n" not in str(info.value)
     assert Sampling(mirror=0.0).resolve({}).mirror == 0.0
+
+
+def test_the_embedded_model_moves_both_arms_as_mirror_images_with_the_coupling_only():
+    """The measured effect (docs/results.md, "Session 17"): on a 'both hands' prompt the wrists of the coupled samples
+    move as mirror images far more closely than those of the same model without the coupling ('a person waves with
+    both hands', 'a person claps': 0.82 / 0.70 without, 0.97 / 0.99 with)."""
+    from parco.mirror import wrist_mirror_corr
+    from parco.model_zoo import DEFAULT_DIR, load_default
+
+    if not (DEFAULT_DIR / "extra.safetensors").is_file():
+        pytest.skip("the embedded checkpoint has no mirror table")
+    model = load_default()
+    assert model.sampling().mirror > 0 and model.pairs
+    text = "a man raises both arms"          # measured here: median 0.68 without, 0.99 with
+    corr = {s: np.median([wrist_mirror_corr(m.features) for m in model.generate_batch(
+        text, 16, seed=0, sampling=Sampling(mirror=s))]) for s in (0.0, model.sampling().mirror)}
+    assert corr[model.sampling().mirror] > 0.9 and corr[model.sampling().mirror] > corr[0.0] + 0.15, corr

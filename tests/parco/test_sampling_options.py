@@ -153,14 +153,18 @@ def _differs(a, b) -> bool:
 
 
 @pytest.mark.parametrize("field, official, words", [("guidance", 1.0, "guidance {:g}"), ("stop", "any", "stop {}"),
-                                                    ("top_k", 0, "top-k {}"), ("contrast", 0.0, "side contrast {:g}")])
+                                                    ("top_k", 0, "top-k {}"), ("contrast", 0.0, "side contrast {:g}"),
+                                                    ("mirror", 0.0, "mirror arms {:g}")])
 def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded, field, official, words):
     """Each recommended setting is what a call without it samples with, its motion's source names it, and the
-    official value samples differently (the prompt names a side, so the side contrast acts on it)."""
+    official value samples differently (the prompt names a side, so the side contrast acts on it; for the mirror
+    coupling it gives both arms one action)."""
     rec = getattr(embedded.sampling(), field)
     assert rec == embedded.ckpt.extra[field] != official
     assert field != "guidance" or embedded.ckpt.extra["cond_drop"] > 0
     text, seeds = "a person walks forward, then waves with the right hand", (1, 2, 3)
+    if field == "mirror":
+        text = "a person walks forward, then waves with both hands"
     default = [embedded.generate_full(text, seed=s) for s in seeds]
     same = embedded.generate_full(text, seed=seeds[0], sampling=Sampling(**{field: rec}))
     off = [embedded.generate_full(text, seed=s, sampling=Sampling(**{field: official})) for s in seeds]
