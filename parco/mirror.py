@@ -2,9 +2,9 @@
 
 ParCo draws each part's code on its own at every step. For a prompt whose arms should move as one
 ("waves both hands", "claps"), the two arm streams then pick their phase independently and drift apart:
-on the embedded corpus the left and right wrists of such motions move as mirror images (median
-correlation 0.99 side to side), the shipped model's only about half as closely (0.49), and those items alone
-held about half of its FID's mean term (docs/results.md, "Session 17").
+on the embedded corpus the left and right wrists of such motions move as mirror images (``wrist_mirror_corr``,
+median 0.99), the shipped model's without this coupling less closely (0.78; on the lateral axis alone 0.49 against
+0.99), and those items held about half of its FID's mean term (docs/results.md, "Session 17").
 
 The two arms have separate codebooks, so which left-arm code mirrors which right-arm code is learned from
 data: every training clip ``NAME`` that has its mirror image ``M`` + ``NAME`` (the HumanML3D convention, which
@@ -18,6 +18,7 @@ legs alternate).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -140,7 +141,8 @@ def build_table(data: str | Path, checkpoint: str | Path, out: str | Path | None
     for key, c in tables.items():
         ckpt.extra_tensors[key] = torch.from_numpy(c.astype(np.int32))
     ckpt.extra["mirror_table"] = {"data": str(data), "split": split, "clip_pairs": len(pairs)}
-    save_checkpoint(out or checkpoint, ckpt)
+    meta = json.loads((Path(checkpoint) / "config.json").read_text(encoding="utf-8"))
+    save_checkpoint(out or checkpoint, ckpt, half=tuple(meta.get("half", ())))   # stored as it was
     c = next(iter(tables.values()))
     return {"pairs": len(pairs), "steps": int(c.sum()) // 2,
             "agreement": float(c.max(1).sum() / max(c.sum(), 1))}
