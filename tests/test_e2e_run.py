@@ -77,36 +77,26 @@ def test_bad_candidate_options_are_one_line_errors(tmp_path, capsys, argv, needl
     assert not (tmp_path / "r").exists() and needle in capsys.readouterr().err
 
 
-def test_guidance_on_a_model_without_null_conditions_fails_before_the_run_directory_exists(tmp_path, capsys):
+@pytest.mark.parametrize("dropped, flags, needle", [
+    (("cond_drop",), ["--guidance", "2"], "--cond-drop"),                          # guidance without null conditions
+    (("mirror", "mirror_table"), ["--mirror-arms", "50"], "parco train mirror"),   # mirror coupling without a table
+])
+def test_a_sampling_the_checkpoint_cannot_do_fails_before_the_run_directory_exists(tmp_path, capsys, dropped, flags,
+                                                                                    needle):
     """Checked against the checkpoint's config.json alone (here one without weights: they are never read)."""
     from parco.cli import main
     from parco.model_zoo import DEFAULT_DIR
 
     meta = json.loads((DEFAULT_DIR / "config.json").read_text())
-    meta["extra"].pop("cond_drop")
-    (tmp_path / "ck").mkdir()
-    (tmp_path / "ck" / "config.json").write_text(json.dumps(meta))
-    argv = ["run", "a person walks", "--out", str(tmp_path / "r"), "--stream", "none", "--checkpoint",
-            str(tmp_path / "ck"), "--guidance", "2"]
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert "--cond-drop" in err and len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
-
-
-def test_mirror_coupling_on_a_model_without_a_mirror_table_fails_before_the_run_directory_exists(tmp_path, capsys):
-    from parco.cli import main
-    from parco.model_zoo import DEFAULT_DIR
-
-    meta = json.loads((DEFAULT_DIR / "config.json").read_text())
-    for key in ("mirror", "mirror_table"):
+    for key in dropped:
         meta["extra"].pop(key, None)
     (tmp_path / "ck").mkdir()
     (tmp_path / "ck" / "config.json").write_text(json.dumps(meta))
     argv = ["run", "a person claps", "--out", str(tmp_path / "r"), "--stream", "none", "--checkpoint",
-            str(tmp_path / "ck"), "--mirror-arms", "50"]
+            str(tmp_path / "ck"), *flags]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert "parco train mirror" in err and len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
+    assert needle in err and len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
 
 
 @pytest.mark.parametrize("text,argv,needle", [("   ", [], "prompt is empty"),
