@@ -477,7 +477,8 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
             parts.append(f"keypoint error median {dev['keypoint_error_median_mm_after']:.1f} mm")
         retime = quality.get("retime_factor")
         if balance and isinstance(retime, (int, float)):
-            parts.append(f"retime x{retime:.2f}" + (" (slowed for balance)" if retime > 1.0 else ""))
+            parts.append(f"retime x{retime:.2f}" + (" (slowed for balance)" if retime > 1.0 and not plan["retime"]
+                                                    else ""))
         if isinstance(sup.get("zmp_margin_min_mm_after"), (int, float)):    # None on a clip without support
             parts.append(f"min ZMP margin {sup['zmp_margin_min_mm_after']:.0f} mm")
         path_dev = q.get("path_deviation_mm", {}).get("max")
@@ -609,9 +610,11 @@ def run(text: str, *, out_dir: str | Path | None = None, robot="default", port: 
                                       f"the out dir holds candidate {i}'s contracts", out) from exc
                 nxt = (f"candidate {queue[n][0]} on the static gait" if queue[n][1] else
                        f"candidate {queue[n][0]} slowed x{queue[n][2]:g}" if queue[n][2] else "the next in the ranking")
-                say(f"  candidate {i} failed the {exc.stage} stage on the {plan['gait']} gait; trying {nxt}")
+                slowed = f" slowed x{retime:g}" if retime else ""
+                say(f"  candidate {i} failed the {exc.stage} stage on the {plan['gait']} gait{slowed}; trying {nxt}")
         if len(result.candidates["tried"]):
-            say(f"  candidate {result.candidates['used']} of {candidates} ({plan['gait']} gait) used after "
+            how = f"{plan['gait']} gait" + (f", slowed x{plan['retime']:g}" if plan["retime"] else "")
+            say(f"  candidate {result.candidates['used']} of {candidates} ({how}) used after "
                 + ", ".join(f"{t['candidate']} ({t['gait']} {t['stage']})" for t in result.candidates["tried"])
                 + " failed")
     if port:

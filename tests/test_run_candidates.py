@@ -252,7 +252,8 @@ def test_a_candidate_out_of_reach_at_the_human_pace_is_re_planned_slowed_after_e
                                                                                (order[1], "retarget")]
     text = "\n".join(lines)
     assert f"trying candidate {order[0]} slowed x3" in text and f"slowed    candidate {order[0]} of 2 (rank 1)" in text
-    assert "slowed x3 to stay within reach" in text
+    assert "slowed x3 to stay within reach" in text and "slowed for balance" not in text
+    assert f"candidate {order[0]} of 2 (dynamic gait, slowed x3) used after" in text
     report = _contracts_agree(tmp_path / "r", pool[order[0]].n_frames)
     assert report["passed"] is True and report["extra"]["retarget"]["retime_factor"] == pipeline.REACH_RETIME
     traj = JointTrajectory.load(tmp_path / "r" / "traj.npz")
