@@ -225,6 +225,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                             [c.text for c in o_captions])
     for name, (ms, t_emb, e_third, e_novel, e_phases, e_texts) in per_row.items():
         e = emb(ms)
+        e_mirrored = [arms_mirrored(t) for t in e_texts]       # the items the mirror coupling pairs
         mean_term, cov_term = M.fid_terms(gt, e)
         frames = np.array([min(len(m), MAX_MOTION_LEN) for m in ms], float)
         paired = name != ROWS[4]       # one motion per ground-truth item, in its order
@@ -236,8 +237,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      "features": feature_gaps(gt_stats, ms, gen.dataset),
                      "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)],
                      "mirror_corr": float(np.nanmedian([wrist_mirror_corr(m, gen.dataset)
-                                                        for m, t in zip(ms, e_texts) if arms_mirrored(t)] or [np.nan])),
-                     "mirror_items": int(sum(arms_mirrored(t) for t in e_texts))}
+                                                        for m, on in zip(ms, e_mirrored) if on] or [np.nan])),
+                     "mirror_items": int(sum(e_mirrored))}
         if paired:
             out[name]["mean_term_by_word"] = mean_term_by_word(gt, e, e_texts)
         if 2 <= novel.sum() <= len(novel) - 2 and 2 <= e_novel.sum() <= len(e_novel) - 2:

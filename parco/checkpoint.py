@@ -210,6 +210,12 @@ def read_extra(directory: str | Path) -> dict:
     return _read_meta(Path(directory) / "config.json").get("extra") or {}
 
 
+def stored_half(directory: str | Path) -> tuple[str, ...]:
+    """The models the checkpoint in ``directory`` stores as float16 (config.json ``"half"``), for saving it again
+    the same way (``save_checkpoint(..., half=...)``)."""
+    return tuple(_read_meta(Path(directory) / "config.json").get("half") or ())
+
+
 def load_checkpoint(directory: str | Path, *, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Rebuild the models stored in ``directory``; they come back in eval mode."""
     directory = Path(directory)
@@ -237,5 +243,6 @@ def load_checkpoint(directory: str | Path, *, map_location: str | torch.device =
     return ckpt
 
 
-__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_extra", "migrate_transformer_v1", "SCHEMA",
+__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_extra", "stored_half", "migrate_transformer_v1",
+           "SCHEMA",
            "SCHEMA_V1"]

@@ -18,7 +18,6 @@ legs alternate).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +115,7 @@ def build_table(data: str | Path, checkpoint: str | Path, out: str | Path | None
     image, and save the checkpoint with it in ``out`` (default: ``checkpoint`` itself). Returns a summary:
     ``{"pairs": clip pairs, "steps": counted steps, "agreement": share of steps whose left code is the most frequent
     one for its right code}``."""
-    from parco.checkpoint import load_checkpoint, save_checkpoint
+    from parco.checkpoint import load_checkpoint, save_checkpoint, stored_half
     from parco.train.loop import progress as bar
     from parco.train.source import load_split
     from parco.train.tokenize import encode_clips
@@ -141,8 +140,7 @@ def build_table(data: str | Path, checkpoint: str | Path, out: str | Path | None
     for key, c in tables.items():
         ckpt.extra_tensors[key] = torch.from_numpy(c.astype(np.int32))
     ckpt.extra["mirror_table"] = {"data": str(data), "split": split, "clip_pairs": len(pairs)}
-    meta = json.loads((Path(checkpoint) / "config.json").read_text(encoding="utf-8"))
-    save_checkpoint(out or checkpoint, ckpt, half=tuple(meta.get("half", ())))   # stored as it was
+    save_checkpoint(out or checkpoint, ckpt, half=stored_half(checkpoint))   # stored as it was
     c = next(iter(tables.values()))
     return {"pairs": len(pairs), "steps": int(c.sum()) // 2,
             "agreement": float(c.max(1).sum() / max(c.sum(), 1))}

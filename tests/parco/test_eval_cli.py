@@ -309,3 +309,20 @@ def test_eval_notes_when_it_samples_below_the_checkpoints_recommended_guidance(w
                                                                          "ck")
     guided.transformer = None   # a VQ-only checkpoint samples nothing
     assert sampling_note(guided, Sampling(), "ck") is None
+
+
+def test_fid_breakdown_splits_the_mean_term_by_caption_word():
+    """Items carrying 'both' (a quarter) hold the whole shift: their share is 1 and their own shift is 4x the
+    whole's; a word on too few items or on too many is left out."""
+    bench = _fid_breakdown()
+    n, rng = 200, np.random.default_rng(0)
+    gt = rng.standard_normal((n, 4))
+    texts = [("a person waves both hands" if i % 4 == 0 else "a person walks forward slowly") for i in range(n)]
+    texts[1] = "a person jumps"                                      # 'jumps': one item only
+    e = gt.copy()
+    e[::4] += np.array([0.2, 0.0, 0.0, 0.0])
+    words = bench.mean_term_by_word(gt, e, texts)
+    assert words["both"][0] == 50 and words["both"][1] == pytest.approx(1.0)
+    assert words["both"][2] == pytest.approx(0.04) and words["hands"] == words["both"]
+    # 'forward' is on 149 items (74 %, over WORD_MAX_SHARE), 'a' and 'person' on all, 'jumps' on one
+    assert not {"forward", "a", "person", "jumps"} & set(words)

@@ -104,6 +104,17 @@ def test_parco_train_mirror_stores_the_count_of_the_codes_and_keeps_the_weights(
     assert (vq.part_names[ia], vq.part_names[ib]) == PAIRS[0] and torch.equal(w, kernel(ref))
 
 
+def test_a_float16_checkpoint_is_saved_with_its_table_still_float16(tmp_path):
+    from parco.checkpoint import stored_half
+
+    data, _ = _mirrored_dataset(tmp_path)
+    ck = _tiny_checkpoint(tmp_path / "ck", data)
+    save_checkpoint(ck, load_checkpoint(ck), half=("vqvae",))
+    build_table(data, ck, tmp_path / "out", progress=False)
+    assert stored_half(tmp_path / "out") == ("vqvae",) and table_key(*PAIRS[0]) in load_checkpoint(
+        tmp_path / "out").extra_tensors
+
+
 def test_a_dataset_without_mirrored_clips_is_a_one_line_error(tmp_path):
     data = synth.make_dataset(tmp_path / "ds", n=8)
     ck = _tiny_checkpoint(tmp_path / "ck", data)

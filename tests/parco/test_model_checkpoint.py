@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from parco.checkpoint import SCHEMA, SCHEMA_V1, Checkpoint, load_checkpoint, migrate_transformer_v1, save_checkpoint
+from parco.checkpoint import (SCHEMA, SCHEMA_V1, Checkpoint, load_checkpoint, migrate_transformer_v1, save_checkpoint,
+                              stored_half)
 from parco.config import TransformerConfig, VQConfig
 from parco.errors import ContractError
 from parco.sampling import sample
@@ -151,6 +152,7 @@ def test_half_storage_halves_the_file_and_loads_rounded_weights_into_float32(tmp
     assert size("half", "vqvae.safetensors") == size("full", "vqvae.safetensors")
     assert json.loads((tmp_path / "half" / "config.json").read_text())["half"] == ["transformer"]
     assert "half" not in json.loads((tmp_path / "full" / "config.json").read_text())
+    assert stored_half(tmp_path / "half") == ("transformer",) and stored_half(tmp_path / "full") == ()
     ck = load_checkpoint(tmp_path / "half")
     got = ck.transformer.state_dict()
     for k, v in trans.state_dict().items():
