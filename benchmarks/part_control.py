@@ -66,7 +66,7 @@ def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompt
         encoder = gen.encoder
         g, stop, k, m = gen.sampling.guidance, gen.sampling.stop, gen.sampling.top_k, gen.sampling.contrast
         row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "contrast": m,
-               "mirror": gen.sampling.mirror, "seeds": seeds,
+               "mirror": gen.sampling.mirror, "draw": gen.sampling.draw, "seeds": seeds,
                "part_accuracy": [], "left_right": [], "left_right_swapped": [], "left_right_side": [], "per_part": [],
                "per_prompt": []}
         for seed in seeds:
@@ -81,7 +81,7 @@ def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompt
                 row["left_right_swapped"].append(lr["success_swapped_only"])
                 row["left_right_side"].append(lr["success_side_only"])
             log(f"{ckpt} guidance {g} stop {stop} top-k {k} side contrast {m:g} mirror arms {row['mirror']:g} "
-                f"seed {seed}: "
+                f"draw guidance {row['draw']:g} seed {seed}: "
                 f"part accuracy {pa['part_accuracy']:.3f}"
                 + (f", left-right {row['left_right'][-1]:.2f}" if n_lr else "") + f" ({time.time() - t0:.0f} s)")
         row["phases"] = by_phase(row.pop("per_prompt"))
@@ -94,16 +94,17 @@ def table(rows: list[dict]) -> str:
     def cell(xs, fmt):
         return (" / ".join(fmt.format(x) for x in xs) + " = " + fmt.format(np.mean(xs))) if xs else "-"
 
-    lines = ["| checkpoint | guidance | stop | top-k | side contrast | mirror arms "
+    lines = ["| checkpoint | guidance | stop | top-k | side contrast | mirror arms | draw guidance "
              "| held-out part accuracy (per seed = mean) "
              "| left-right strict "
              "| swapped only | side only | Root / R_Leg / L_Leg / Backbone / R_Arm / L_Arm | 1- / 2- / 3-phase prompts (extra actions) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pp = " / ".join(f"{v:.2f}" for v in r["per_part"].values())
         ph = " / ".join(f"{d['part_accuracy']:.3f} ({d['extra_per_prompt']:.2f})" for d in r["phases"].values())
         lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {r['stop']} | {r.get('top_k') or '-'} | "
                      f"{r.get('contrast') or '-'} | {r.get('mirror') or '-'} | "
+                     f"{'-' if r.get('draw') in (None, r['guidance']) else format(r['draw'], 'g')} | "
                      f"{cell(r['part_accuracy'], '{:.3f}')} | "
                      f"{cell(r['left_right'], '{:.2f}')} | {cell(r['left_right_swapped'], '{:.2f}')} | "
                      f"{cell(r['left_right_side'], '{:.2f}')} | {pp} | {ph} |")
@@ -126,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated side-contrast scales, 0 = off (default 0)")
     ap.add_argument("--mirror-arms", type=_floats, default=[0.0],
                     help="comma-separated mirror-coupling scales of the arms (parco.mirror), 0 = off (default 0)")
+    ap.add_argument("--draw-guidance", type=_floats, default=[None],
+                    help="comma-separated draw-guidance scales (parco.sampling, 'Draw guidance'; default: the plain "
+                         "guided draw)")
     ap.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
     ap.add_argument("--prompts", type=int, default=400, help="held-out prompts per seed (default 400)")
     ap.add_argument("--left-right", type=int, default=100, help="left-right pairs per seed (0 = skip; default 100)")
@@ -133,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--output", type=Path, default=None, help="write the rows as JSON")
     args = ap.parse_args(argv)
     try:     # every combination of the lists, each value checked by Sampling (one line naming the flag)
-        samplings = [Sampling(guidance=g, stop=stop, top_k=k, contrast=m, mirror=a) for g in args.guidance
-                     for stop in args.stop for k in args.top_k for m in args.side_contrast for a in args.mirror_arms]
+        samplings = [Sampling(guidance=g, stop=stop, top_k=k, contrast=m, mirror=a, draw=w) for g in args.guidance
+                     for stop in args.stop for k in args.top_k for m in args.side_contrast for a in args.mirror_arms
+                     for w in args.draw_guidance]
     except PromptError as exc:
         print(f"part_control: {exc}", file=sys.stderr)
         return 2

@@ -98,7 +98,8 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
 
 def add_sampling_arguments(parser, official: bool = False) -> None:
     """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group); read them with
-    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance``, ``--side-contrast`` and ``--mirror-arms`` default
+    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance``, ``--side-contrast``, ``--draw-guidance`` and
+    ``--mirror-arms`` default
     to None: the checkpoint's recommendation, or with ``official`` the official sampler's value
     (``Sampling.resolve``)."""
     said = (lambda off, rec: f"Default: {off} (official)") if official else \
@@ -118,6 +119,11 @@ def add_sampling_arguments(parser, official: bool = False) -> None:
     parser.add_argument("--side-contrast", type=float, default=None, metavar="M", dest="contrast",
                         help="push each sample away from the left-right mirror image of its prompt by M (0 = off; "
                              "not in the paper; a prompt that names no side is unchanged). " + said("0", "scale"))
+    parser.add_argument("--draw-guidance", type=float, default=None, metavar="W", dest="draw",
+                        help="draw among the top-k candidates that --guidance and --side-contrast pick with their "
+                             "odds at guidance W instead (lower W keeps more of the model's variety; not in the "
+                             "paper; categorical sampling with --top-k only). "
+                             + said("the guidance scale", "W"))
     parser.add_argument("--mirror-arms", type=float, default=None, metavar="S", dest="mirror",
                         help="draw the two arms' codes jointly, favouring mirror-image pairs by S, for prompts whose "
                              "arm clauses all name both arms ('waves both hands', 'claps'; parco.mirror; 0 = off; "
@@ -145,8 +151,10 @@ class Sampling:
     ``contrast`` (side contrast, 0 = off): the sampler's ``contrast`` scale with the condition of the prompt's
     left-right mirror image (``parco.text.swap_left_right``) as the negative (``conditions``). ``mirror`` (0 = off):
     the scale of the sampler's paired arm draws for the prompts ``parco.text.arms_mirrored`` picks (``parco.mirror``;
-    categorical sampling only, greedy decoding ignores it). Values are checked on construction (one-line
-    ``PromptError``)."""
+    categorical sampling only, greedy decoding ignores it). ``draw`` (draw guidance): the guidance scale the draw
+    among the top-k candidates weighs them with (the sampler's ``draw_guidance``); left None it is the
+    checkpoint's ``extra["draw"]`` when top-k is not 0, else (and with ``official=True``) the guidance scale, the
+    plain guided draw; a value other than the guidance scale needs top-k >= 1 (greedy decoding ignores it). Values are checked on construction (one-line ``PromptError``)."""
 
     greedy: bool = False
     top_k: int | None = None
@@ -155,6 +163,7 @@ class Sampling:
     guidance: float | None = None
     contrast: float | None = None
     mirror: float | None = None
+    draw: float | None = None
 
     def __post_init__(self):
         if self.top_k is not None and (isinstance(self.top_k, bool) or not isinstance(self.top_k, (int, np.integer))
@@ -171,11 +180,12 @@ class Sampling:
         check_guidance(self.guidance)
         check_guidance(self.contrast, "--side-contrast", "0 = off")
         check_guidance(self.mirror, "--mirror-arms", "0 = off")
+        check_guidance(self.draw, "--draw-guidance", "the guidance scale = the plain draw")
         # plain Python numbers (numpy scalars are accepted and converted)
         object.__setattr__(self, "temperature", float(self.temperature))
         if self.top_k is not None:
             object.__setattr__(self, "top_k", int(self.top_k))
-        for key in ("guidance", "contrast", "mirror"):
+        for key in ("guidance", "contrast", "mirror", "draw"):
             if getattr(self, key) is not None:
                 object.__setattr__(self, key, float(getattr(self, key)))
 
@@ -184,11 +194,11 @@ class Sampling:
         """The flags of ``add_sampling_arguments`` (checked)."""
         return cls(greedy=bool(args.greedy), top_k=args.top_k, temperature=float(args.temperature), stop=args.stop,
                    guidance=args.guidance, contrast=getattr(args, "contrast", None),
-                   mirror=getattr(args, "mirror", None))
+                   mirror=getattr(args, "mirror", None), draw=getattr(args, "draw", None))
 
     @property
     def resolved(self) -> bool:
-        return None not in (self.top_k, self.stop, self.guidance, self.contrast, self.mirror)
+        return None not in (self.top_k, self.stop, self.guidance, self.contrast, self.mirror, self.draw)
 
     def resolve(self, extra: dict | None, name: str = "", official: bool = False) -> "Sampling":
         """Every None filled (see the class doc). ``PromptError`` when guidance other than 1 is asked of a model
@@ -222,8 +232,15 @@ class Sampling:
         if mirror and not extra.get("mirror_table"):     # written with the table by `parco train mirror`
             raise PromptError(f"mirror coupling {mirror:g} needs a checkpoint with a mirror table (parco train mirror "
                               f"--data DIR --checkpoint CKPT); {name or 'this checkpoint'} has none (use --mirror-arms 0)")
+        # a recommended draw weighs top-k candidates: with every id (top-k 0) the draw is the plain one
+        draw = self.draw if self.draw is not None else recommended.get("draw", guidance) if top_k else guidance
+        if isinstance(draw, bool) or not guidance_ok(draw):
+            raise PromptError(f'{where}["draw"] is {draw!r}; expected a finite number >= 0')
+        if float(draw) != guidance and not top_k and not self.greedy:
+            raise PromptError(f"--draw-guidance {float(draw):g} weighs the top-k candidates of the guided draw; "
+                              f"it needs --top-k >= 1 (or --draw-guidance {guidance:g}, the guidance scale)")
         return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast),
-                                   mirror=float(mirror))
+                                   mirror=float(mirror), draw=float(draw))
 
     def options(self) -> dict:
         """``parco.sampling.sample`` keywords (a resolved value only) but the conditions: those come from
@@ -231,8 +248,9 @@ class Sampling:
         ``mirror``."""
         if not self.resolved:
             raise ValueError(f"{self} is not resolved (Sampling.resolve)")
+        draw = None if self.greedy or self.draw == self.guidance else self.draw
         return {"greedy": self.greedy, "top_k": self.top_k or None, "temperature": self.temperature,
-                "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast}
+                "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast, "draw_guidance": draw}
 
     def conditions(self, encoder, texts, repeat: int = 1, pairs: tuple = ()) -> dict:
         """``{"cond": (B, dim), "negative": (B, dim) or None, "coupling": Coupling or None}`` for
@@ -272,6 +290,8 @@ class Sampling:
                  f"top-k {self.top_k}" if self.top_k and draws else "",
                  f"side contrast {self.contrast:g}" if self.contrast else "",
                  f"mirror arms {self.mirror:g}" if self.mirror and draws else "",
+                 f"draw guidance {self.draw:g}" if self.draw is not None and self.draw != self.guidance and draws
+                 else "",
                  f"temperature {self.temperature:g}" if self.temperature != 1.0 and draws else ""]
         return ", ".join(p for p in parts if p)
 

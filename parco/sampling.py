@@ -36,6 +36,14 @@ candidates (``MIRROR_CANDIDATES`` when sampling from every id) with probability
 ``p_a(i) p_b(j) (1 + scale W[i, j])``: independent where the kernel says nothing, mirror pairs favoured
 where both parts find them plausible.
 
+**Draw guidance** (``draw_guidance=w``, not in the paper; categorical sampling with ``top_k``): guidance picks
+*which* codes are candidates and, by default, also how likely each is; a large scale sharpens the draw among
+them and takes away the motion's variety (the embedded model on one draw of its corpus: FID 0.0053 at
+guidance 1.5, 0.0084 at 2.75, but part control falls at 1.5; docs/results.md "Session 18"). With
+``draw_guidance`` the ``top_k`` candidates are still those of the guided logits ``u + s (c - u) + m (c - n)``,
+but the draw among them (and the stop rule's End probability) weighs them by ``u + w (c - u) + m (c - n)``:
+text-following candidates at less sharpened odds.
+
 **Decoding plan.** The sampler does not call the modules: a :class:`DecodePlan` reads
 the weights of ``model.parts`` once and runs each step as plain functional ops. In fp32
 and bf16 the plan stacks the six parts' same-shaped weights of every layer once into
@@ -760,7 +768,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
            min_tokens: int = 0, return_logits: bool = False, precision: str = "fp32",
            draft: str | None = None, draft_tokens: int = 16, stop: str = "any",
            backend: str | None = None, guidance: float = 1.0, negative: torch.Tensor | None = None,
-           contrast: float = 0.0, coupling: Coupling | None = None) -> SampleResult:
+           contrast: float = 0.0, coupling: Coupling | None = None,
+           draw_guidance: float | None = None) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -785,6 +794,9 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     contrast"). One more row per sample whose negative differs.
     ``coupling``: paired draws (a :class:`Coupling` over the ``B`` samples; module doc), categorical sampling only;
     a coupling with no rows, or scale 0, draws exactly what ``None`` draws.
+    ``draw_guidance`` ``w`` (module doc "Draw guidance"; categorical sampling with ``top_k``, not with ``draft``):
+    the ``top_k`` candidates come from the guided logits, the draw among them weighs them at guidance ``w``
+    (returned logits are those weights, -inf outside the candidates); None or ``w == guidance`` is the plain draw.
     """
     cfg = model.cfg
     if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
@@ -792,6 +804,11 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     if not guidance_ok(contrast) or (contrast != 0.0 and (draft is not None or negative is None)):
         raise ValueError(f"contrast must be a finite scale >= 0 (0 = off; with a negative condition, not with draft), "
                          f"got {contrast!r}")
+    if draw_guidance is not None and (not guidance_ok(draw_guidance) or greedy or draft is not None or not top_k):
+        raise ValueError(f"draw_guidance must be a finite scale >= 0 for categorical sampling with top_k (not greedy, "
+                         f"not with draft), got {draw_guidance!r} (greedy={greedy}, top_k={top_k})")
+    if draw_guidance is not None and float(draw_guidance) == float(guidance):
+        draw_guidance = None                        # the plain draw, bit for bit
     if negative is not None and tuple(negative.shape) != tuple(cond.shape):
         raise ValueError(f"negative must have the shape of cond {tuple(cond.shape)}, got {tuple(negative.shape)}")
     if stop not in ("any", "mean") or (stop == "mean" and draft is not None):
@@ -814,7 +831,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         has = (negative != cond).any(dim=1) if contrast else None
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
                        return_logits, precision, stop, backend, guidance, negative, contrast,
-                       has if has is not None and bool(has.any()) else None, couple)
+                       has if has is not None and bool(has.any()) else None, couple, draw_guidance)
 
 
 def _check_coupling(coupling: Coupling | None, batch: int, cfg, greedy: bool) -> tuple | None:
@@ -841,12 +858,12 @@ def _check_coupling(coupling: Coupling | None, batch: int, cfg, greedy: bool) ->
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None, couple=None):
+            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None, couple=None, draw=None):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
     B, P, dev = cond.shape[0], cfg.n_parts, cond.device
-    guided = guidance != 1.0
+    guided = guidance != 1.0 or draw is not None        # draw (draw guidance) needs the null rows too
     # rows [cond; null (guided); negative of the samples in `has` (contrast)]: the extra rows follow their sample's
     # tokens; `has` (None: no negative rows) marks, per active sample, whether it has one
     extra = ([torch.zeros_like(cond)] if guided else []) + ([negative[has]] if has is not None else [])
@@ -860,11 +877,20 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
         z = plan.step(tok, cond if tok is None else None, cache, pos, drop)[:, :, 0]
         if plain:
             return z
-        c = z[:n]
-        out = z[n:2 * n] + guidance * (c - z[n:2 * n]) if guided else c.clone()
-        if has is not None:
-            out[has] = out[has] + contrast * (c[has] - z[copies * n:])
-        return out
+        c, u = z[:n], z[n:2 * n]
+
+        def guided_by(scale):
+            out = u + scale * (c - u) if guided else c.clone()
+            if has is not None:
+                out[has] = out[has] + contrast * (c[has] - z[copies * n:])
+            return out
+
+        out = guided_by(guidance)
+        if draw is None:
+            return out
+        # the top_k candidates of the guided logits, weighed at the draw's scale (ties at the k-th value stay in)
+        kth = out.topk(min(top_k, out.shape[-1]), dim=-1).values[..., -1:]
+        return guided_by(draw).masked_fill(out < kth, float("-inf"))
 
     cache = plan.new_cache(cond.shape[0])
     logits = step(None, 0)                                                # (B_active, P, K+1)

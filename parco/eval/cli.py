@@ -161,9 +161,10 @@ def sampling_record(how, bundle=None, name: str = "") -> dict:
 
     if bundle is not None and bundle.transformer is not None:
         return dataclasses.asdict(how.resolve(bundle.extra, name, official=True))
-    # nothing is sampled: the flags as given, None read as the official values
-    return {k: OFFICIAL_SAMPLING[k] if v is None and k in OFFICIAL_SAMPLING else v
-            for k, v in dataclasses.asdict(how).items()}
+    # nothing is sampled: the flags as given, None read as the official values (the draw: at the guidance scale)
+    rec = {k: OFFICIAL_SAMPLING[k] if v is None and k in OFFICIAL_SAMPLING else v
+           for k, v in dataclasses.asdict(how).items()}
+    return {**rec, "draw": rec["guidance"] if rec["draw"] is None else rec["draw"]}
 
 
 def sampling_note(bundle, sampling, name) -> str | None:
@@ -179,8 +180,10 @@ def sampling_note(bundle, sampling, name) -> str | None:
     for key, said, flag in (("guidance", "guidance 1", "--guidance {:g}"), ("stop", "stop rule any", "--stop {}"),
                             ("top_k", "every id (no top-k)", "--top-k {}"),
                             ("contrast", "no side contrast", "--side-contrast {:g}"),
-                            ("mirror", "no mirror coupling", "--mirror-arms {:g}")):
-        if getattr(sampling, key) is None and getattr(rec, key) != OFFICIAL_SAMPLING[key]:
+                            ("mirror", "no mirror coupling", "--mirror-arms {:g}"),
+                            ("draw", "the plain guided draw", "--draw-guidance {:g}")):
+        official_value = rec.guidance if key == "draw" else OFFICIAL_SAMPLING[key]
+        if getattr(sampling, key) is None and getattr(rec, key) != official_value:
             official.append(said)
             recommended.append(flag.format(getattr(rec, key)))
     if not official:

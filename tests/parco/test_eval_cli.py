@@ -225,10 +225,12 @@ def test_sampling_flags_are_recorded_and_checked(world, capsys):
                      "--stop", "mean", "--threads", "1", "-o", str(out), "-q"])
     assert rc == 0
     assert json.loads(out.read_text())["sampling"] == {"greedy": False, "top_k": 5, "temperature": 0.7, "stop": "mean",
-                                                          "guidance": 1.0, "contrast": 0.0, "mirror": 0.0}
+                                                          "guidance": 1.0, "contrast": 0.0, "mirror": 0.0,
+                                                          "draw": 1.0}
     capsys.readouterr()
     for flags, needle in ((["--top-k", "-1"], "--top-k"), (["--temperature", "0"], "--temperature"),
-                          (["--rerank", "0"], "--rerank"), (["--side-contrast", "-1"], "--side-contrast")):
+                          (["--rerank", "0"], "--rerank"), (["--side-contrast", "-1"], "--side-contrast"),
+                          (["--draw-guidance", "-1"], "--draw-guidance")):
         rc = parco_main(["eval", "--checkpoint", str(ckpt), "--dataset", str(root), "--source", "real", "-q"] + flags)
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and needle in err[0]

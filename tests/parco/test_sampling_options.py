@@ -16,22 +16,43 @@ from test_model_sampling import COND, model  # noqa: F401  (the sharp-logit tiny
 # the shape of a shipped record
 SHIPPED = {"guidance": 3.0, "stop": "mean", "top_k": 5, "contrast": 0.5, "mirror": 100.0, "cond_drop": 0.1,
            "mirror_table": {"data": "corpus", "split": "train", "clip_pairs": 10}}
-OFF = {"top_k": 0, "stop": "any", "guidance": 1.0, "contrast": 0.0, "mirror": 0.0}   # the official sampler
+OFF = {"top_k": 0, "stop": "any", "guidance": 1.0, "contrast": 0.0, "mirror": 0.0, "draw": 1.0}   # the official sampler
 
 
 def test_none_fields_take_the_checkpoints_recommendation_or_the_official_values():
-    assert Sampling().resolve(SHIPPED) == Sampling(top_k=5, stop="mean", guidance=3.0, contrast=0.5, mirror=100.0)
+    assert Sampling().resolve(SHIPPED) == Sampling(top_k=5, stop="mean", guidance=3.0, contrast=0.5, mirror=100.0,
+                                                   draw=3.0)
     assert Sampling().resolve(SHIPPED, official=True) == Sampling(**OFF)
     assert Sampling().resolve({}) == Sampling(**OFF)   # naming none
-    given = Sampling(top_k=0, stop="any", guidance=2.0, temperature=0.9, contrast=0.0, mirror=0.0)
+    given = Sampling(top_k=0, stop="any", guidance=2.0, temperature=0.9, contrast=0.0, mirror=0.0, draw=2.0)
     assert given.resolve(SHIPPED) == given == given.resolve(SHIPPED, official=True)   # what is given wins
     assert Sampling(top_k=7).resolve(SHIPPED) == Sampling(top_k=7, stop="mean", guidance=3.0, contrast=0.5,
-                                                          mirror=100.0)
+                                                          mirror=100.0, draw=3.0)
     assert Sampling(greedy=True).resolve(SHIPPED).greedy
     numpy = Sampling(top_k=np.int64(3), guidance=np.float32(2.0), contrast=np.float64(1),
                      mirror=np.float32(4)).resolve(SHIPPED)
-    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0, contrast=1.0, mirror=4.0) and type(numpy.top_k) is int
-    assert type(numpy.contrast) is float and type(numpy.mirror) is float
+    assert numpy == Sampling(top_k=3, stop="mean", guidance=2.0, contrast=1.0, mirror=4.0, draw=2.0)
+    assert type(numpy.top_k) is int and type(numpy.contrast) is float and type(numpy.mirror) is float
+
+
+def test_the_recommended_draw_guidance_weighs_the_top_k_candidates():
+    rec = {**SHIPPED, "draw": 2.0}
+    assert Sampling().resolve(rec).draw == 2.0
+    assert Sampling(top_k=7).resolve(rec).draw == 2.0
+    assert Sampling(guidance=4.0).resolve(rec).draw == 2.0            # its own setting, like the others
+    assert Sampling(guidance=4.0, draw=1.5).resolve(rec).draw == 1.5
+    assert Sampling().resolve(rec, official=True).draw == 1.0          # official: the plain draw at guidance 1
+    assert type(Sampling(draw=np.float32(2)).resolve(rec).draw) is float
+    # the candidates it weighs are the top-k's: every id draws plainly, and asking for both is refused (greedy
+    # decoding ignores it)
+    assert Sampling(top_k=0).resolve(rec).draw == 3.0
+    with pytest.raises(PromptError, match="--draw-guidance 2 .*--top-k >= 1"):
+        Sampling(top_k=0, draw=2.0).resolve(rec)
+    assert Sampling(top_k=0, greedy=True, draw=2.0).resolve(rec).options()["draw_guidance"] is None
+    assert Sampling(top_k=0, draw=3.0).resolve(rec).draw == 3.0        # equal to the guidance scale: plain
+    for bad in (-1, True, math.nan):
+        with pytest.raises(PromptError, match=r'extra\["draw"\]'):
+            Sampling().resolve({**SHIPPED, "draw": bad}, "ck")
 
 
 def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
@@ -49,6 +70,7 @@ def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
     ({"guidance": -1.0}, "--guidance"), ({"guidance": math.inf}, "--guidance"),
     ({"contrast": -0.1}, "--side-contrast"), ({"contrast": math.nan}, "--side-contrast"),
     ({"mirror": -1.0}, "--mirror-arms"), ({"mirror": math.inf}, "--mirror-arms"),
+    ({"draw": -1.0}, "--draw-guidance"), ({"draw": math.nan}, "--draw-guidance"),
 ])
 def test_bad_values_are_one_line_errors_naming_the_flag(kwargs, flag):
     with pytest.raises(PromptError, match=flag) as info:
@@ -74,7 +96,9 @@ def test_options_are_the_samplers_keywords_of_a_resolved_value_only():
     with pytest.raises(ValueError, match="not resolved"):
         Sampling().options()
     assert Sampling().resolve(SHIPPED).options() == {"greedy": False, "top_k": 5, "temperature": 1.0,
-                                                     "stop": "mean", "guidance": 3.0, "contrast": 0.5}
+                                                     "stop": "mean", "guidance": 3.0, "contrast": 0.5,
+                                                     "draw_guidance": None}          # equal to the guidance: plain
+    assert Sampling(draw=2.0).resolve(SHIPPED).options()["draw_guidance"] == 2.0
     assert Sampling().resolve({}).options()["top_k"] is None            # 0: every id
 
 
@@ -83,6 +107,8 @@ def test_label_names_what_differs_from_the_official_sampler():
     assert Sampling().resolve(SHIPPED).label() == "guidance 3, stop mean, top-k 5, side contrast 0.5, mirror arms 100"
     assert Sampling(temperature=0.9).resolve({}).label() == "temperature 0.9"
     assert Sampling(greedy=True, temperature=0.9).resolve(SHIPPED).label() == "guidance 3, stop mean, side contrast 0.5"
+    assert Sampling(draw=2.0).resolve(SHIPPED).label().endswith("mirror arms 100, draw guidance 2")
+    assert Sampling(draw=2.0, greedy=True).resolve(SHIPPED).label() == "guidance 3, stop mean, side contrast 0.5"
 
 
 def test_flags_round_trip_through_the_shared_parser():
@@ -90,8 +116,10 @@ def test_flags_round_trip_through_the_shared_parser():
     add_sampling_arguments(p)
     assert Sampling.from_args(p.parse_args([])) == Sampling()
     got = Sampling.from_args(p.parse_args(["--top-k", "0", "--stop", "any", "--guidance", "2", "--temperature", "0.8",
-                                           "--greedy", "--side-contrast", "0.25", "--mirror-arms", "7"]))
-    assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0, contrast=0.25, mirror=7.0)
+                                           "--greedy", "--side-contrast", "0.25", "--mirror-arms", "7",
+                                           "--draw-guidance", "1.5"]))
+    assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0, contrast=0.25, mirror=7.0,
+                           draw=1.5)
     with pytest.raises(PromptError, match="--top-k"):
         Sampling.from_args(p.parse_args(["--top-k", "-2"]))
 
@@ -154,11 +182,13 @@ def _differs(a, b) -> bool:
 
 @pytest.mark.parametrize("field, official, words", [("guidance", 1.0, "guidance {:g}"), ("stop", "any", "stop {}"),
                                                     ("top_k", 0, "top-k {}"), ("contrast", 0.0, "side contrast {:g}"),
-                                                    ("mirror", 0.0, "mirror arms {:g}")])
+                                                    ("mirror", 0.0, "mirror arms {:g}"),
+                                                    ("draw", 2.75, "draw guidance {:g}")])
 def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded, field, official, words):
     """Each recommended setting is what a call without it samples with, its motion's source names it, and the
     official value samples differently (the prompt names a side, so the side contrast acts on it; for the mirror
-    coupling it gives both arms one action)."""
+    coupling it gives both arms one action; the draw guidance's official value is the guidance scale, the plain
+    guided draw)."""
     rec = getattr(embedded.sampling(), field)
     assert rec == embedded.ckpt.extra[field] != official
     assert field != "guidance" or embedded.ckpt.extra["cond_drop"] > 0
@@ -170,5 +200,7 @@ def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded
     off = [embedded.generate_full(text, seed=s, sampling=Sampling(**{field: official})) for s in seeds]
     assert not _differs(default[0], same)
     label = words.format(rec)
-    assert label in default[0].motion.source and label.rsplit(" ", 1)[0] not in off[0].motion.source
+    items = lambda g: g.motion.source.rsplit("(", 1)[1].rstrip(")").split(", ")  # noqa: E731  (the label's items)
+    assert label in items(default[0])
+    assert not any(i.startswith(label.rsplit(" ", 1)[0] + " ") for i in items(off[0]))
     assert any(_differs(d, o) for d, o in zip(default, off))
