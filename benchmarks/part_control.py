@@ -66,7 +66,8 @@ def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompt
         encoder = gen.encoder
         g, stop, k, m = gen.sampling.guidance, gen.sampling.stop, gen.sampling.top_k, gen.sampling.contrast
         row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "contrast": m,
-               "mirror": gen.sampling.mirror, "draw": gen.sampling.draw, "seeds": seeds,
+               "mirror": gen.sampling.mirror, "draw": gen.sampling.draw, "draw_tokens": gen.sampling.draw_tokens,
+               "seeds": seeds,
                "part_accuracy": [], "left_right": [], "left_right_swapped": [], "left_right_side": [], "per_part": [],
                "per_prompt": []}
         for seed in seeds:
@@ -81,7 +82,7 @@ def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompt
                 row["left_right_swapped"].append(lr["success_swapped_only"])
                 row["left_right_side"].append(lr["success_side_only"])
             log(f"{ckpt} guidance {g} stop {stop} top-k {k} side contrast {m:g} mirror arms {row['mirror']:g} "
-                f"draw guidance {row['draw']:g} seed {seed}: "
+                f"draw guidance {row['draw']:g} draw tokens {row['draw_tokens']} seed {seed}: "
                 f"part accuracy {pa['part_accuracy']:.3f}"
                 + (f", left-right {row['left_right'][-1]:.2f}" if n_lr else "") + f" ({time.time() - t0:.0f} s)")
         row["phases"] = by_phase(row.pop("per_prompt"))
@@ -94,7 +95,7 @@ def table(rows: list[dict]) -> str:
     def cell(xs, fmt):
         return (" / ".join(fmt.format(x) for x in xs) + " = " + fmt.format(np.mean(xs))) if xs else "-"
 
-    lines = ["| checkpoint | guidance | stop | top-k | side contrast | mirror arms | draw guidance "
+    lines = ["| checkpoint | guidance | stop | top-k | side contrast | mirror arms | draw guidance (tokens) "
              "| held-out part accuracy (per seed = mean) "
              "| left-right strict "
              "| swapped only | side only | Root / R_Leg / L_Leg / Backbone / R_Arm / L_Arm | 1- / 2- / 3-phase prompts (extra actions) |",
@@ -102,9 +103,11 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         pp = " / ".join(f"{v:.2f}" for v in r["per_part"].values())
         ph = " / ".join(f"{d['part_accuracy']:.3f} ({d['extra_per_prompt']:.2f})" for d in r["phases"].values())
+        draw = "-" if r.get("draw") in (None, r["guidance"]) else format(r["draw"], "g") + (
+            "" if r.get("draw_tokens") is None else f" ({r['draw_tokens']})")
         lines.append(f"| {r['checkpoint']} | {r['guidance']:g} | {r['stop']} | {r.get('top_k') or '-'} | "
                      f"{r.get('contrast') or '-'} | {r.get('mirror') or '-'} | "
-                     f"{'-' if r.get('draw') in (None, r['guidance']) else format(r['draw'], 'g')} | "
+                     f"{draw} | "
                      f"{cell(r['part_accuracy'], '{:.3f}')} | "
                      f"{cell(r['left_right'], '{:.2f}')} | {cell(r['left_right_swapped'], '{:.2f}')} | "
                      f"{cell(r['left_right_side'], '{:.2f}')} | {pp} | {ph} |")
@@ -127,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated side-contrast scales, 0 = off (default 0)")
     ap.add_argument("--mirror-arms", type=_floats, default=[0.0],
                     help="comma-separated mirror-coupling scales of the arms (parco.mirror), 0 = off (default 0)")
+    ap.add_argument("--draw-tokens", type=_ints, default=[None],
+                    help="comma-separated token counts the draw guidance weighs (default: every token)")
     ap.add_argument("--draw-guidance", type=_floats, default=[None],
                     help="comma-separated draw-guidance scales (parco.sampling, 'Draw guidance'; default: the plain "
                          "guided draw)")
@@ -137,9 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--output", type=Path, default=None, help="write the rows as JSON")
     args = ap.parse_args(argv)
     try:     # every combination of the lists, each value checked by Sampling (one line naming the flag)
-        samplings = [Sampling(guidance=g, stop=stop, top_k=k, contrast=m, mirror=a, draw=w) for g in args.guidance
-                     for stop in args.stop for k in args.top_k for m in args.side_contrast for a in args.mirror_arms
-                     for w in args.draw_guidance]
+        samplings = [Sampling(guidance=g, stop=stop, top_k=k, contrast=m, mirror=a, draw=w, draw_tokens=n)
+                     for g in args.guidance for stop in args.stop for k in args.top_k for m in args.side_contrast
+                     for a in args.mirror_arms for w in args.draw_guidance for n in args.draw_tokens]
     except PromptError as exc:
         print(f"part_control: {exc}", file=sys.stderr)
         return 2

@@ -124,6 +124,9 @@ def add_sampling_arguments(parser, official: bool = False) -> None:
                              "odds at guidance W instead (lower W keeps more of the model's variety; not in the "
                              "paper; categorical sampling with --top-k only). "
                              + said("the guidance scale", "W"))
+    parser.add_argument("--draw-tokens", type=int, default=None, metavar="N",
+                        help="--draw-guidance weighs the first N tokens only (the motion's first 4N frames); later "
+                             "tokens draw at --guidance. " + said("every token", "N"))
     parser.add_argument("--mirror-arms", type=float, default=None, metavar="S", dest="mirror",
                         help="draw the two arms' codes jointly, favouring mirror-image pairs by S, for prompts whose "
                              "arm clauses all name both arms ('waves both hands', 'claps'; parco.mirror; 0 = off; "
@@ -154,7 +157,9 @@ class Sampling:
     categorical sampling only, greedy decoding ignores it). ``draw`` (draw guidance): the guidance scale the draw
     among the top-k candidates weighs them with (the sampler's ``draw_guidance``); left None it is the
     checkpoint's ``extra["draw"]`` when top-k is not 0, else (and with ``official=True``) the guidance scale, the
-    plain guided draw; a value other than the guidance scale needs top-k >= 1 (greedy decoding ignores it). Values are checked on construction (one-line ``PromptError``)."""
+    plain guided draw; a value other than the guidance scale needs top-k >= 1 (greedy decoding ignores it).
+    ``draw_tokens``: ``draw`` weighs the first ``draw_tokens`` tokens only (None, also when resolved: every token;
+    ``extra["draw_tokens"]`` when left None and the draw is the recommended one). Values are checked on construction (one-line ``PromptError``)."""
 
     greedy: bool = False
     top_k: int | None = None
@@ -164,6 +169,7 @@ class Sampling:
     contrast: float | None = None
     mirror: float | None = None
     draw: float | None = None
+    draw_tokens: int | None = None
 
     def __post_init__(self):
         if self.top_k is not None and (isinstance(self.top_k, bool) or not isinstance(self.top_k, (int, np.integer))
@@ -181,10 +187,14 @@ class Sampling:
         check_guidance(self.contrast, "--side-contrast", "0 = off")
         check_guidance(self.mirror, "--mirror-arms", "0 = off")
         check_guidance(self.draw, "--draw-guidance", "the guidance scale = the plain draw")
+        if self.draw_tokens is not None and (isinstance(self.draw_tokens, bool) or not isinstance(
+                self.draw_tokens, (int, np.integer)) or self.draw_tokens < 0):
+            raise PromptError(f"--draw-tokens must be an integer >= 0, got {self.draw_tokens!r}")
         # plain Python numbers (numpy scalars are accepted and converted)
         object.__setattr__(self, "temperature", float(self.temperature))
-        if self.top_k is not None:
-            object.__setattr__(self, "top_k", int(self.top_k))
+        for key in ("top_k", "draw_tokens"):
+            if getattr(self, key) is not None:
+                object.__setattr__(self, key, int(getattr(self, key)))
         for key in ("guidance", "contrast", "mirror", "draw"):
             if getattr(self, key) is not None:
                 object.__setattr__(self, key, float(getattr(self, key)))
@@ -194,7 +204,8 @@ class Sampling:
         """The flags of ``add_sampling_arguments`` (checked)."""
         return cls(greedy=bool(args.greedy), top_k=args.top_k, temperature=float(args.temperature), stop=args.stop,
                    guidance=args.guidance, contrast=getattr(args, "contrast", None),
-                   mirror=getattr(args, "mirror", None), draw=getattr(args, "draw", None))
+                   mirror=getattr(args, "mirror", None), draw=getattr(args, "draw", None),
+                   draw_tokens=getattr(args, "draw_tokens", None))
 
     @property
     def resolved(self) -> bool:
@@ -236,11 +247,16 @@ class Sampling:
         draw = self.draw if self.draw is not None else recommended.get("draw", guidance) if top_k else guidance
         if isinstance(draw, bool) or not guidance_ok(draw):
             raise PromptError(f'{where}["draw"] is {draw!r}; expected a finite number >= 0')
+        draw_tokens = self.draw_tokens if self.draw_tokens is not None or self.draw is not None else \
+            recommended.get("draw_tokens")
+        if draw_tokens is not None and (isinstance(draw_tokens, bool) or not isinstance(draw_tokens, int)
+                                        or draw_tokens < 0):
+            raise PromptError(f'{where}["draw_tokens"] is {draw_tokens!r}; expected an integer >= 0')
         if float(draw) != guidance and not top_k and not self.greedy:
             raise PromptError(f"--draw-guidance {float(draw):g} weighs the top-k candidates of the guided draw; "
                               f"it needs --top-k >= 1 (or --draw-guidance {guidance:g}, the guidance scale)")
         return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast),
-                                   mirror=float(mirror), draw=float(draw))
+                                   mirror=float(mirror), draw=float(draw), draw_tokens=draw_tokens)
 
     def options(self) -> dict:
         """``parco.sampling.sample`` keywords (a resolved value only) but the conditions: those come from
@@ -248,9 +264,10 @@ class Sampling:
         ``mirror``."""
         if not self.resolved:
             raise ValueError(f"{self} is not resolved (Sampling.resolve)")
-        draw = None if self.greedy or self.draw == self.guidance else self.draw
+        draw = None if self.greedy or self.draw == self.guidance or self.draw_tokens == 0 else self.draw
         return {"greedy": self.greedy, "top_k": self.top_k or None, "temperature": self.temperature,
-                "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast, "draw_guidance": draw}
+                "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast, "draw_guidance": draw,
+                "draw_tokens": self.draw_tokens if draw is not None else None}
 
     def conditions(self, encoder, texts, repeat: int = 1, pairs: tuple = ()) -> dict:
         """``{"cond": (B, dim), "negative": (B, dim) or None, "coupling": Coupling or None}`` for
@@ -290,8 +307,9 @@ class Sampling:
                  f"top-k {self.top_k}" if self.top_k and draws else "",
                  f"side contrast {self.contrast:g}" if self.contrast else "",
                  f"mirror arms {self.mirror:g}" if self.mirror and draws else "",
-                 f"draw guidance {self.draw:g}" if self.draw is not None and self.draw != self.guidance and draws
-                 else "",
+                 (f"draw guidance {self.draw:g}" + (f" for {self.draw_tokens} tokens" if self.draw_tokens is not None
+                                                   else "")
+                  if self.draw is not None and self.draw != self.guidance and self.draw_tokens != 0 and draws else ""),
                  f"temperature {self.temperature:g}" if self.temperature != 1.0 and draws else ""]
         return ", ".join(p for p in parts if p)
 

@@ -42,7 +42,8 @@ them and takes away the motion's variety (the embedded model on one draw of its 
 guidance 1.5, 0.0084 at 2.75, but part control falls at 1.5; docs/results.md "Session 18"). With
 ``draw_guidance`` the ``top_k`` candidates are still those of the guided logits ``u + s (c - u) + m (c - n)``,
 but the draw among them (and the stop rule's End probability) weighs them by ``u + w (c - u) + m (c - n)``:
-text-following candidates at less sharpened odds.
+text-following candidates at less sharpened odds. ``draw_tokens=n`` does this for the first ``n`` tokens only: a
+sharp draw there starts the action at once, where the corpus's clips start at rest (docs/results.md "Session 18").
 
 **Decoding plan.** The sampler does not call the modules: a :class:`DecodePlan` reads
 the weights of ``model.parts`` once and runs each step as plain functional ops. In fp32
@@ -769,7 +770,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
            draft: str | None = None, draft_tokens: int = 16, stop: str = "any",
            backend: str | None = None, guidance: float = 1.0, negative: torch.Tensor | None = None,
            contrast: float = 0.0, coupling: Coupling | None = None,
-           draw_guidance: float | None = None) -> SampleResult:
+           draw_guidance: float | None = None, draw_tokens: int | None = None) -> SampleResult:
     """Sample token sequences for a batch of conditions ``cond (B, cond_dim)``.
 
     ``min_tokens``: End is masked out (logit -inf) at steps ``< min_tokens``; with
@@ -797,6 +798,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     ``draw_guidance`` ``w`` (module doc "Draw guidance"; categorical sampling with ``top_k``, not with ``draft``):
     the ``top_k`` candidates come from the guided logits, the draw among them weighs them at guidance ``w``
     (returned logits are those weights, -inf outside the candidates); None or ``w == guidance`` is the plain draw.
+    ``draw_tokens`` ``n``: the draw guidance weighs the first ``n`` tokens of each sample only (its start, ``4 n``
+    frames), later tokens draw plainly; None: every token, 0: none.
     """
     cfg = model.cfg
     if not guidance_ok(guidance) or (guidance != 1.0 and draft is not None):
@@ -807,7 +810,10 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     if draw_guidance is not None and (not guidance_ok(draw_guidance) or greedy or draft is not None or not top_k):
         raise ValueError(f"draw_guidance must be a finite scale >= 0 for categorical sampling with top_k (not greedy, "
                          f"not with draft), got {draw_guidance!r} (greedy={greedy}, top_k={top_k})")
-    if draw_guidance is not None and float(draw_guidance) == float(guidance):
+    if draw_tokens is not None and (isinstance(draw_tokens, bool) or not isinstance(draw_tokens, int)
+                                    or draw_tokens < 0):
+        raise ValueError(f"draw_tokens must be None (every token) or an integer >= 0, got {draw_tokens!r}")
+    if draw_guidance is not None and (float(draw_guidance) == float(guidance) or draw_tokens == 0):
         draw_guidance = None                        # the plain draw, bit for bit
     if negative is not None and tuple(negative.shape) != tuple(cond.shape):
         raise ValueError(f"negative must have the shape of cond {tuple(cond.shape)}, got {tuple(negative.shape)}")
@@ -831,7 +837,8 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
         has = (negative != cond).any(dim=1) if contrast else None
         return _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens,
                        return_logits, precision, stop, backend, guidance, negative, contrast,
-                       has if has is not None and bool(has.any()) else None, couple, draw_guidance)
+                       has if has is not None and bool(has.any()) else None, couple, draw_guidance,
+                       draw_tokens)
 
 
 def _check_coupling(coupling: Coupling | None, batch: int, cfg, greedy: bool) -> tuple | None:
@@ -858,7 +865,8 @@ def _check_coupling(coupling: Coupling | None, batch: int, cfg, greedy: bool) ->
 
 
 def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_tokens, return_logits, precision,
-            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None, couple=None, draw=None):
+            stop="any", backend=None, guidance=1.0, negative=None, contrast=0.0, has=None, couple=None, draw=None,
+            draw_tokens=None):
     cfg = model.cfg
     plan = decode_plan(model, precision, backend)
     drop = cfg.dropout if model.training else 0.0
@@ -886,7 +894,7 @@ def _sample(model, cond, greedy, top_k, temperature, generator, max_tokens, min_
             return out
 
         out = guided_by(guidance)
-        if draw is None:
+        if draw is None or (draw_tokens is not None and pos >= draw_tokens):   # pos: the index of the token drawn
             return out
         # the top_k candidates of the guided logits, weighed at the draw's scale (ties at the k-th value stay in)
         kth = out.topk(min(top_k, out.shape[-1]), dim=-1).values[..., -1:]

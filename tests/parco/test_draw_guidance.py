@@ -70,6 +70,35 @@ def test_draws_follow_the_weights_not_the_guided_odds(model):
     assert float(0.5 * (p_draw - p_guided).abs().sum(-1).max()) > 0.1, "the case must tell the two odds apart"
 
 
+def test_draw_tokens_weigh_the_first_tokens_only(model):
+    """With ``draw_tokens=2`` steps 0-1 are the draw guidance's weights, every later step the plain guided logits
+    (the full-recompute reference on the sampled prefix); 0 tokens is the plain draw bit for bit."""
+    g = torch.Generator().manual_seed(12)
+    cond = torch.randn(3, COND, generator=g)
+    kw = dict(greedy=False, top_k=4, guidance=3.0, return_logits=True)
+    res = sample(model, cond, draw_guidance=1.0, draw_tokens=2, generator=torch.Generator().manual_seed(2), **kw)
+    assert int(res.lengths.max()) >= 4, "the case must run past the draw's tokens"
+    for b in range(3):
+        n = int(res.lengths[b])
+        drawn = expected_weights(model, res.tokens[b, :, :n], cond[b], cond[b], 3.0, 1.0, 0.0, 4)
+        plain = expected_weights(model, res.tokens[b, :, :n], cond[b], cond[b], 3.0, 3.0, 0.0, 4)
+        steps = min(drawn.shape[1], res.logits.shape[2])
+        for t in range(steps):
+            ref = drawn[:, t] if t < 2 else plain[:, t]
+            got = res.logits[b, :, t]
+            if t >= 2:       # later steps return the guided logits themselves: compare the candidates' values
+                got = got.masked_fill(~torch.isfinite(ref), float("-inf"))
+            finite = torch.isfinite(ref)
+            assert torch.equal(torch.isfinite(got), finite), (b, t)
+            torch.testing.assert_close(got[finite], ref[finite], atol=1e-4, rtol=1e-4)
+    a = sample(model, cond, generator=torch.Generator().manual_seed(3), **kw)
+    z = sample(model, cond, draw_guidance=1.0, draw_tokens=0, generator=torch.Generator().manual_seed(3), **kw)
+    assert torch.equal(a.tokens, z.tokens) and torch.equal(a.logits, z.logits)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="draw_tokens"):
+            sample(model, cond, draw_guidance=1.0, draw_tokens=bad, **kw)
+
+
 def test_the_guidance_scale_itself_is_the_plain_draw_bit_for_bit(model):
     cond = torch.randn(4, COND, generator=torch.Generator().manual_seed(6))
     kw = dict(greedy=False, top_k=5, guidance=2.5, return_logits=True)

@@ -226,7 +226,7 @@ def test_sampling_flags_are_recorded_and_checked(world, capsys):
     assert rc == 0
     assert json.loads(out.read_text())["sampling"] == {"greedy": False, "top_k": 5, "temperature": 0.7, "stop": "mean",
                                                           "guidance": 1.0, "contrast": 0.0, "mirror": 0.0,
-                                                          "draw": 1.0}
+                                                          "draw": 1.0, "draw_tokens": None}
     capsys.readouterr()
     for flags, needle in ((["--top-k", "-1"], "--top-k"), (["--temperature", "0"], "--temperature"),
                           (["--rerank", "0"], "--rerank"), (["--side-contrast", "-1"], "--side-contrast"),

@@ -55,6 +55,25 @@ def test_the_recommended_draw_guidance_weighs_the_top_k_candidates():
             Sampling().resolve({**SHIPPED, "draw": bad}, "ck")
 
 
+def test_draw_tokens_go_with_the_draw_they_belong_to():
+    rec = {**SHIPPED, "draw": 1.5, "draw_tokens": 4}
+    assert Sampling().resolve(rec).draw_tokens == 4
+    assert Sampling(draw=2.0).resolve(rec).draw_tokens is None      # a draw of one's own: every token
+    assert Sampling(draw_tokens=8).resolve(rec) == Sampling().resolve(rec).__class__(
+        top_k=5, stop="mean", guidance=3.0, contrast=0.5, mirror=100.0, draw=1.5, draw_tokens=8)
+    assert Sampling().resolve(rec, official=True).draw_tokens is None
+    assert Sampling().resolve(rec).options()["draw_tokens"] == 4
+    assert Sampling(draw=3.0).resolve(rec).options()["draw_tokens"] is None   # the plain draw: nothing to count
+    assert Sampling().resolve(rec).label().endswith("draw guidance 1.5 for 4 tokens")
+    assert Sampling(draw_tokens=0).resolve(rec).options()["draw_guidance"] is None
+    assert type(Sampling(draw_tokens=np.int64(3)).draw_tokens) is int
+    for bad in (-1, True, 2.5):
+        with pytest.raises(PromptError, match=r'extra\["draw_tokens"\]'):
+            Sampling().resolve({**rec, "draw_tokens": bad}, "ck")
+        with pytest.raises(PromptError, match="--draw-tokens"):
+            Sampling(draw_tokens=bad)
+
+
 def test_guidance_other_than_one_needs_a_model_trained_with_null_conditions():
     assert Sampling(guidance=1.0).resolve({}).guidance == 1.0
     assert Sampling(guidance=3.0).resolve({"cond_drop": 0.1}).guidance == 3.0
@@ -97,7 +116,7 @@ def test_options_are_the_samplers_keywords_of_a_resolved_value_only():
         Sampling().options()
     assert Sampling().resolve(SHIPPED).options() == {"greedy": False, "top_k": 5, "temperature": 1.0,
                                                      "stop": "mean", "guidance": 3.0, "contrast": 0.5,
-                                                     "draw_guidance": None}          # equal to the guidance: plain
+                                                     "draw_guidance": None, "draw_tokens": None}   # = guidance: plain
     assert Sampling(draw=2.0).resolve(SHIPPED).options()["draw_guidance"] == 2.0
     assert Sampling().resolve({}).options()["top_k"] is None            # 0: every id
 
@@ -117,9 +136,9 @@ def test_flags_round_trip_through_the_shared_parser():
     assert Sampling.from_args(p.parse_args([])) == Sampling()
     got = Sampling.from_args(p.parse_args(["--top-k", "0", "--stop", "any", "--guidance", "2", "--temperature", "0.8",
                                            "--greedy", "--side-contrast", "0.25", "--mirror-arms", "7",
-                                           "--draw-guidance", "1.5"]))
+                                           "--draw-guidance", "1.5", "--draw-tokens", "4"]))
     assert got == Sampling(greedy=True, top_k=0, temperature=0.8, stop="any", guidance=2.0, contrast=0.25, mirror=7.0,
-                           draw=1.5)
+                           draw=1.5, draw_tokens=4)
     with pytest.raises(PromptError, match="--top-k"):
         Sampling.from_args(p.parse_args(["--top-k", "-2"]))
 
