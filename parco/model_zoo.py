@@ -159,7 +159,8 @@ class Sampling:
     checkpoint's ``extra["draw"]`` when top-k is not 0, else (and with ``official=True``) the guidance scale, the
     plain guided draw; a value other than the guidance scale needs top-k >= 1 (greedy decoding ignores it).
     ``draw_tokens``: ``draw`` weighs the first ``draw_tokens`` tokens only (None, also when resolved: every token;
-    ``extra["draw_tokens"]`` when left None and the draw is the recommended one). Values are checked on construction (one-line ``PromptError``)."""
+    ``extra["draw_tokens"]`` when left None and the draw is the recommended one). Values are checked on
+    construction (one-line ``PromptError``)."""
 
     greedy: bool = False
     top_k: int | None = None
