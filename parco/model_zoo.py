@@ -125,8 +125,8 @@ def add_sampling_arguments(parser, official: bool = False) -> None:
                              "paper; categorical sampling with --top-k only). "
                              + said("the guidance scale", "W"))
     parser.add_argument("--draw-tokens", type=int, default=None, metavar="N",
-                        help="--draw-guidance weighs the first N tokens only (the motion's first 4N frames); later "
-                             "tokens draw at --guidance. " + said("every token", "N"))
+                        help="--draw-guidance weighs the first N tokens only (the motion's first 4N frames; 50 = "
+                             "every token); later tokens draw at --guidance. " + said("every token", "N"))
     parser.add_argument("--mirror-arms", type=float, default=None, metavar="S", dest="mirror",
                         help="draw the two arms' codes jointly, favouring mirror-image pairs by S, for prompts whose "
                              "arm clauses all name both arms ('waves both hands', 'claps'; parco.mirror; 0 = off; "
@@ -158,9 +158,9 @@ class Sampling:
     among the top-k candidates weighs them with (the sampler's ``draw_guidance``); left None it is the
     checkpoint's ``extra["draw"]`` when top-k is not 0, else (and with ``official=True``) the guidance scale, the
     plain guided draw; a value other than the guidance scale needs top-k >= 1 (greedy decoding ignores it).
-    ``draw_tokens``: ``draw`` weighs the first ``draw_tokens`` tokens only (None, also when resolved: every token;
-    ``extra["draw_tokens"]`` when left None and the draw is the recommended one). Values are checked on
-    construction (one-line ``PromptError``)."""
+    ``draw_tokens``: ``draw`` weighs the first ``draw_tokens`` tokens only; left None it is the checkpoint's
+    ``extra["draw_tokens"]``, else (also when resolved) None: every token (50 or more: every token too, a motion has
+    at most 50). Values are checked on construction (one-line ``PromptError``)."""
 
     greedy: bool = False
     top_k: int | None = None
@@ -248,8 +248,7 @@ class Sampling:
         draw = self.draw if self.draw is not None else recommended.get("draw", guidance) if top_k else guidance
         if isinstance(draw, bool) or not guidance_ok(draw):
             raise PromptError(f'{where}["draw"] is {draw!r}; expected a finite number >= 0')
-        draw_tokens = self.draw_tokens if self.draw_tokens is not None or self.draw is not None else \
-            recommended.get("draw_tokens")
+        draw_tokens = self.draw_tokens if self.draw_tokens is not None else recommended.get("draw_tokens")
         if draw_tokens is not None and (isinstance(draw_tokens, bool) or not isinstance(draw_tokens, int)
                                         or draw_tokens < 0):
             raise PromptError(f'{where}["draw_tokens"] is {draw_tokens!r}; expected an integer >= 0')

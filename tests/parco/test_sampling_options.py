@@ -55,10 +55,11 @@ def test_the_recommended_draw_guidance_weighs_the_top_k_candidates():
             Sampling().resolve({**SHIPPED, "draw": bad}, "ck")
 
 
-def test_draw_tokens_go_with_the_draw_they_belong_to():
+def test_draw_tokens_are_a_setting_of_their_own():
     rec = {**SHIPPED, "draw": 1.5, "draw_tokens": 4}
     assert Sampling().resolve(rec).draw_tokens == 4
-    assert Sampling(draw=2.0).resolve(rec).draw_tokens is None      # a draw of one's own: every token
+    assert Sampling(draw=2.0).resolve(rec).draw_tokens == 4
+    assert Sampling(draw=2.0).resolve(SHIPPED).draw_tokens is None  # none recommended: every token
     assert Sampling(draw_tokens=8).resolve(rec) == Sampling().resolve(rec).__class__(
         top_k=5, stop="mean", guidance=3.0, contrast=0.5, mirror=100.0, draw=1.5, draw_tokens=8)
     assert Sampling().resolve(rec, official=True).draw_tokens is None
@@ -210,6 +211,8 @@ def test_the_embedded_model_samples_with_its_recommendation_and_says_so(embedded
     guided draw)."""
     rec = getattr(embedded.sampling(), field)
     assert rec == embedded.ckpt.extra[field] != official
+    if field == "draw" and embedded.ckpt.extra.get("draw_tokens") is not None:
+        words += f" for {embedded.ckpt.extra['draw_tokens']} tokens"
     assert field != "guidance" or embedded.ckpt.extra["cond_drop"] > 0
     text, seeds = "a person walks forward, then waves with the right hand", (1, 2, 3)
     if field == "mirror":
