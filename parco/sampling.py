@@ -42,8 +42,10 @@ them and takes away the motion's variety (the embedded model on one draw of its 
 guidance 1.5, 0.0084 at 2.75, but part control falls at 1.5; docs/results.md "Session 18"). With
 ``draw_guidance`` the ``top_k`` candidates are still those of the guided logits ``u + s (c - u) + m (c - n)``,
 but the draw among them (and the stop rule's End probability) weighs them by ``u + w (c - u) + m (c - n)``:
-text-following candidates at less sharpened odds. ``draw_tokens=n`` does this for the first ``n`` tokens only: a
-sharp draw there starts the action at once, where the corpus's clips start at rest (docs/results.md "Session 18").
+text-following candidates at less sharpened odds. ``draw_tokens=n`` does this for the first ``n`` tokens only: on
+the embedded corpus most of the FID that guidance costs is lost on a motion's first two tokens (a sharp first draw
+starts the body off its rest pose), and later tokens at full guidance keep the part control (docs/results.md
+"Session 18").
 
 **Decoding plan.** The sampler does not call the modules: a :class:`DecodePlan` reads
 the weights of ``model.parts`` once and runs each step as plain functional ops. In fp32
