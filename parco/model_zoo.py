@@ -98,10 +98,9 @@ def length_tokens(length_s: float | None, fps: float, rate: int, max_tokens: int
 
 def add_sampling_arguments(parser, official: bool = False) -> None:
     """The sampling flags shared by ``parco generate`` and ``parco eval`` (argparse parser or group); read them with
-    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance``, ``--side-contrast``, ``--draw-guidance`` and
-    ``--mirror-arms`` default
-    to None: the checkpoint's recommendation, or with ``official`` the official sampler's value
-    (``Sampling.resolve``)."""
+    ``Sampling.from_args``. ``--top-k``, ``--stop``, ``--guidance``, ``--side-contrast``, ``--draw-guidance``,
+    ``--draw-tokens`` and ``--mirror-arms`` default to None: the checkpoint's recommendation, or with ``official`` the
+    official sampler's value (``Sampling.resolve``)."""
     said = (lambda off, rec: f"Default: {off} (official)") if official else \
         (lambda off, rec: f"Default: the checkpoint's recommended {rec} ({off} when it names none)")
     parser.add_argument("--greedy", action="store_true", help="argmax decoding instead of categorical sampling")

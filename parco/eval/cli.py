@@ -181,14 +181,13 @@ def sampling_note(bundle, sampling, name) -> str | None:
                             ("top_k", "every id (no top-k)", "--top-k {}"),
                             ("contrast", "no side contrast", "--side-contrast {:g}"),
                             ("mirror", "no mirror coupling", "--mirror-arms {:g}"),
-                            ("draw", "the plain guided draw", "--draw-guidance {:g}"),
-                            ("draw_tokens", "the draw guidance on every token", "--draw-tokens {}")):
-        official_value = rec.guidance if key == "draw" else OFFICIAL_SAMPLING.get(key)
-        if key == "draw_tokens" and rec.draw == rec.guidance:
-            continue                                    # no draw guidance: its token count says nothing
+                            ("draw", "the plain guided draw", "--draw-guidance {:g}")):
+        official_value = rec.guidance if key == "draw" else OFFICIAL_SAMPLING[key]
         if getattr(sampling, key) is None and getattr(rec, key) != official_value:
             official.append(said)
             recommended.append(flag.format(getattr(rec, key)))
+    if "--draw-guidance" in " ".join(recommended) and sampling.draw_tokens is None and rec.draw_tokens is not None:
+        recommended.append(f"--draw-tokens {rec.draw_tokens}")          # the tokens the recommended draw weighs
     if not official:
         return None
     return (f"note: sampling with {' and '.join(official)} (the official protocol); {name} recommends "

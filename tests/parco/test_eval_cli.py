@@ -309,6 +309,10 @@ def test_eval_notes_when_it_samples_below_the_checkpoints_recommended_guidance(w
     assert "sampling with no side contrast (" in sampling_note(guided, Sampling(guidance=2.5, stop="any", top_k=0), "ck")
     assert "recommends --top-k 10 --side-contrast 0.5," in sampling_note(guided, Sampling(guidance=2.5, stop="any"),
                                                                          "ck")
+    guided.extra |= {"draw": 1.0, "draw_tokens": 2}
+    note = sampling_note(guided, Sampling(guidance=2.5, stop="any", top_k=10, contrast=0.5), "ck")
+    assert "sampling with the plain guided draw (" in note and "recommends --draw-guidance 1 --draw-tokens 2," in note
+    assert sampling_note(guided, Sampling(guidance=2.5, stop="any", top_k=10, contrast=0.5, draw=2.5), "ck") is None
     guided.transformer = None   # a VQ-only checkpoint samples nothing
     assert sampling_note(guided, Sampling(), "ck") is None
 
