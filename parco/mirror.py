@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from parco.data.layout import MIRROR_PREFIX   # clip NAME's mirror image is clip M + NAME
 from parco.errors import ParcoError
 
 PAIRS = (("R_Arm", "L_Arm"),)
-MIRROR_PREFIX = "M"   # clip NAME's mirror image is clip M + NAME
 
 
 def table_key(a: str, b: str) -> str:

@@ -187,8 +187,10 @@ class Sampling:
         check_guidance(self.contrast, "--side-contrast", "0 = off")
         check_guidance(self.mirror, "--mirror-arms", "0 = off")
         check_guidance(self.draw, "--draw-guidance", "the guidance scale = the plain draw")
-        if self.draw_tokens is not None and (isinstance(self.draw_tokens, bool) or not isinstance(
-                self.draw_tokens, (int, np.integer)) or self.draw_tokens < 0):
+        from parco.sampling import draw_tokens_ok  # the sampler owns the rule
+
+        n = int(self.draw_tokens) if isinstance(self.draw_tokens, np.integer) else self.draw_tokens
+        if n is not None and not draw_tokens_ok(n):
             raise PromptError(f"--draw-tokens must be an integer >= 0, got {self.draw_tokens!r}")
         # plain Python numbers (numpy scalars are accepted and converted)
         object.__setattr__(self, "temperature", float(self.temperature))
@@ -233,7 +235,7 @@ class Sampling:
             raise PromptError(f'{where}["top_k"] is {top_k!r}; expected an integer >= 0')
         contrast = self.contrast if self.contrast is not None else \
             recommended.get("contrast", OFFICIAL_SAMPLING["contrast"])
-        from parco.sampling import guidance_ok  # the sampler owns the rule for a scale
+        from parco.sampling import draw_tokens_ok, guidance_ok  # the sampler owns the rules
 
         if isinstance(contrast, bool) or not guidance_ok(contrast):
             raise PromptError(f'{where}["contrast"] is {contrast!r}; expected a finite number >= 0')
@@ -248,8 +250,7 @@ class Sampling:
         if isinstance(draw, bool) or not guidance_ok(draw):
             raise PromptError(f'{where}["draw"] is {draw!r}; expected a finite number >= 0')
         draw_tokens = self.draw_tokens if self.draw_tokens is not None else recommended.get("draw_tokens")
-        if draw_tokens is not None and (isinstance(draw_tokens, bool) or not isinstance(draw_tokens, int)
-                                        or draw_tokens < 0):
+        if draw_tokens is not None and not draw_tokens_ok(draw_tokens):
             raise PromptError(f'{where}["draw_tokens"] is {draw_tokens!r}; expected an integer >= 0')
         if float(draw) != guidance and not top_k and not self.greedy:
             raise PromptError(f"--draw-guidance {float(draw):g} weighs the top-k candidates of the guided draw; "
@@ -301,14 +302,14 @@ class Sampling:
         """What differs from the official sampler, e.g. "guidance 3, stop mean, top-k 10" ("" when nothing; top-k and
         temperature only for categorical sampling, greedy decoding ignores them)."""
         draws = not self.greedy
+        draw = "" if self.draw in (None, self.guidance) or self.draw_tokens == 0 or not draws else \
+            f"draw guidance {self.draw:g}" + ("" if self.draw_tokens is None else f" for {self.draw_tokens} tokens")
         parts = [f"guidance {self.guidance:g}" if self.guidance not in (None, 1.0) else "",
                  f"stop {self.stop}" if self.stop not in (None, DEFAULT_STOP) else "",
                  f"top-k {self.top_k}" if self.top_k and draws else "",
                  f"side contrast {self.contrast:g}" if self.contrast else "",
                  f"mirror arms {self.mirror:g}" if self.mirror and draws else "",
-                 (f"draw guidance {self.draw:g}" + (f" for {self.draw_tokens} tokens" if self.draw_tokens is not None
-                                                   else "")
-                  if self.draw is not None and self.draw != self.guidance and self.draw_tokens != 0 and draws else ""),
+                 draw,
                  f"temperature {self.temperature:g}" if self.temperature != 1.0 and draws else ""]
         return ", ".join(p for p in parts if p)
 

@@ -648,6 +648,11 @@ def guidance_ok(scale) -> bool:
     return isinstance(scale, numbers.Real) and math.isfinite(scale) and scale >= 0
 
 
+def draw_tokens_ok(n) -> bool:
+    """The one rule for ``draw_tokens``: a Python integer >= 0 (not a bool)."""
+    return isinstance(n, int) and not isinstance(n, bool) and n >= 0
+
+
 def _widest_packed_input(model: ParCoTransformer) -> int:
     """The widest input of the matmuls a native plan packs (block and FuseMLP weights; the condition
     projection and the heads stay float32)."""
@@ -812,8 +817,7 @@ def sample(model: ParCoTransformer, cond: torch.Tensor, *, greedy: bool = True, 
     if draw_guidance is not None and (not guidance_ok(draw_guidance) or greedy or draft is not None or not top_k):
         raise ValueError(f"draw_guidance must be a finite scale >= 0 for categorical sampling with top_k (not greedy, "
                          f"not with draft), got {draw_guidance!r} (greedy={greedy}, top_k={top_k})")
-    if draw_tokens is not None and (isinstance(draw_tokens, bool) or not isinstance(draw_tokens, int)
-                                    or draw_tokens < 0):
+    if draw_tokens is not None and not draw_tokens_ok(draw_tokens):
         raise ValueError(f"draw_tokens must be None (every token) or an integer >= 0, got {draw_tokens!r}")
     if draw_guidance is not None and (float(draw_guidance) == float(guidance) or draw_tokens == 0):
         draw_guidance = None                        # the plain draw, bit for bit
@@ -1045,7 +1049,7 @@ def _sample_with_draft(model: ParCoTransformer, cond: torch.Tensor, precision: s
             stats["proposed"] += len(proposals)
 
 
-__all__ = ["sample", "SampleResult", "Coupling", "MIRROR_CANDIDATES",
+__all__ = ["sample", "SampleResult", "Coupling", "MIRROR_CANDIDATES", "draw_tokens_ok",
            "DecodePlan", "decode_plan", "resolve_backend", "per_part_layout", "draft_stats",
            "PRECISIONS",
            "BACKENDS", "BACKEND_ENV", "OFFICIAL_EMPTY_CODE"]

@@ -32,6 +32,7 @@ import numpy as np
 from parco.corpus import checks, text
 from parco.corpus.render import FPS, Rendered, render
 from parco.corpus.spec import ClipSpec, heldout_document, redrawn, sample_clip
+from parco.data.layout import MIRROR_PREFIX
 from parco.errors import ParcoError
 
 MIN_FRAMES = 41   # joints; features get >= 40 frames (the official text-motion filter)
@@ -136,7 +137,7 @@ def make_base(cfg: CorpusConfig, base: int, with_mirror: bool = True) -> list[Cl
         m = spec.mirrored()
         m = ClipSpec(m.segments, m.text_seed, mirrored_from=name)
         m, rm = _fit_length(m)
-        out.append(Clip("M" + name, split, m, rm, text.captions(m, rm.segments)))
+        out.append(Clip(MIRROR_PREFIX + name, split, m, rm, text.captions(m, rm.segments)))
     return out
 
 

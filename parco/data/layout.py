@@ -24,6 +24,7 @@ from parco.skeleton import skeleton_for
 
 FEATURE_DIMS = {"humanml3d": 263, "kit": 251}
 SPLITS = ("train", "val", "test", "train_val", "all")
+MIRROR_PREFIX = "M"   # the HumanML3D convention: clip NAME's left-right mirror image is clip M + NAME
 
 
 class DatasetError(ParcoError):

@@ -186,7 +186,8 @@ def sampling_note(bundle, sampling, name) -> str | None:
         if getattr(sampling, key) is None and getattr(rec, key) != official_value:
             official.append(said)
             recommended.append(flag.format(getattr(rec, key)))
-    if "--draw-guidance" in " ".join(recommended) and sampling.draw_tokens is None and rec.draw_tokens is not None:
+    if sampling.draw is None and rec.draw != rec.guidance and sampling.draw_tokens is None \
+            and rec.draw_tokens is not None:
         recommended.append(f"--draw-tokens {rec.draw_tokens}")          # the tokens the recommended draw weighs
     if not official:
         return None

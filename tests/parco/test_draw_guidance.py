@@ -117,11 +117,12 @@ def test_a_draw_scale_with_guidance_one_runs_the_null_condition_for_the_weights(
     torch.testing.assert_close(got[torch.isfinite(got)], ref[torch.isfinite(ref)], atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("kwargs", [dict(greedy=True, top_k=5), dict(greedy=False, top_k=None),
-                                    dict(greedy=False, top_k=5, draft="bf16"), dict(greedy=False, top_k=5),
-                                    ])
-def test_what_it_cannot_do_is_refused(model, kwargs):
-    scale = -1.0 if kwargs == dict(greedy=False, top_k=5) else 2.0
+@pytest.mark.parametrize("scale, guidance, kwargs", [
+    (2.0, 3.0, dict(greedy=True, top_k=5)),                    # greedy decoding
+    (2.0, 3.0, dict(greedy=False, top_k=None)),                # no candidates to weigh
+    (2.0, 1.0, dict(greedy=False, top_k=5, draft="bf16")),     # draft decoding (guidance 1: the draft allows it)
+    (-1.0, 3.0, dict(greedy=False, top_k=5)),                  # a scale below 0
+])
+def test_what_it_cannot_do_is_refused(model, scale, guidance, kwargs):
     with pytest.raises(ValueError, match="draw_guidance"):
-        sample(model.eval(), torch.zeros(1, COND), guidance=3.0 if "draft" not in kwargs else 1.0,
-               draw_guidance=scale, **kwargs)
+        sample(model.eval(), torch.zeros(1, COND), guidance=guidance, draw_guidance=scale, **kwargs)
