@@ -233,30 +233,32 @@ class Sampling:
         top_k = self.top_k if self.top_k is not None else recommended.get("top_k", OFFICIAL_SAMPLING["top_k"])
         if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 0:
             raise PromptError(f'{where}["top_k"] is {top_k!r}; expected an integer >= 0')
-        contrast = self.contrast if self.contrast is not None else \
-            recommended.get("contrast", OFFICIAL_SAMPLING["contrast"])
         from parco.sampling import draw_tokens_ok, guidance_ok  # the sampler owns the rules
 
-        if isinstance(contrast, bool) or not guidance_ok(contrast):
-            raise PromptError(f'{where}["contrast"] is {contrast!r}; expected a finite number >= 0')
-        mirror = self.mirror if self.mirror is not None else recommended.get("mirror", OFFICIAL_SAMPLING["mirror"])
-        if isinstance(mirror, bool) or not guidance_ok(mirror):
-            raise PromptError(f'{where}["mirror"] is {mirror!r}; expected a finite number >= 0')
+        def scale(key: str, value):
+            """``value`` (given, or ``extra[key]``) checked as a scale (a bool is not one)."""
+            if isinstance(value, bool) or not guidance_ok(value):
+                raise PromptError(f'{where}["{key}"] is {value!r}; expected a finite number >= 0')
+            return float(value)
+
+        contrast = scale("contrast", self.contrast if self.contrast is not None else
+                         recommended.get("contrast", OFFICIAL_SAMPLING["contrast"]))
+        mirror = scale("mirror", self.mirror if self.mirror is not None else
+                       recommended.get("mirror", OFFICIAL_SAMPLING["mirror"]))
         if mirror and not extra.get("mirror_table"):     # written with the table by `parco train mirror`
             raise PromptError(f"mirror coupling {mirror:g} needs a checkpoint with a mirror table (parco train mirror "
                               f"--data DIR --checkpoint CKPT); {name or 'this checkpoint'} has none (use --mirror-arms 0)")
         # a recommended draw weighs top-k candidates: with every id (top-k 0) the draw is the plain one
-        draw = self.draw if self.draw is not None else recommended.get("draw", guidance) if top_k else guidance
-        if isinstance(draw, bool) or not guidance_ok(draw):
-            raise PromptError(f'{where}["draw"] is {draw!r}; expected a finite number >= 0')
+        draw = scale("draw", self.draw if self.draw is not None else
+                     recommended.get("draw", guidance) if top_k else guidance)
         draw_tokens = self.draw_tokens if self.draw_tokens is not None else recommended.get("draw_tokens")
         if draw_tokens is not None and not draw_tokens_ok(draw_tokens):
             raise PromptError(f'{where}["draw_tokens"] is {draw_tokens!r}; expected an integer >= 0')
-        if float(draw) != guidance and not top_k and not self.greedy:
-            raise PromptError(f"--draw-guidance {float(draw):g} weighs the top-k candidates of the guided draw; "
+        if draw != guidance and not top_k and not self.greedy:
+            raise PromptError(f"--draw-guidance {draw:g} weighs the top-k candidates of the guided draw; "
                               f"it needs --top-k >= 1 (or --draw-guidance {guidance:g}, the guidance scale)")
-        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=float(contrast),
-                                   mirror=float(mirror), draw=float(draw), draw_tokens=draw_tokens)
+        return dataclasses.replace(self, top_k=top_k, stop=stop, guidance=guidance, contrast=contrast, mirror=mirror,
+                                   draw=draw, draw_tokens=draw_tokens)
 
     def options(self) -> dict:
         """``parco.sampling.sample`` keywords (a resolved value only) but the conditions: those come from
