@@ -11,7 +11,9 @@ Generated rows sample with the checkpoint's recommended guidance, stop rule and 
 unless ``--guidance`` / ``--stop`` / ``--top-k`` / ``--temperature`` / ``--greedy`` say otherwise. FID is also given per
 ground-truth length tercile, for the items of clips that show a held-out composition (``heldout.json``) apart
 from the rest, and by the item's number of phases (``labels/NAME.json`` segments; time-ranged items, one phase cut
-from a longer clip, apart). If fixing the length removes most of the gap to
+from a longer clip, apart), and within each third of the motion's own time (first / middle / last third of every
+motion against the same third of the ground truth's: where in a motion the gap is; session 19 found guidance's cost
+in the first third). If fixing the length removes most of the gap to
 the VQ-VAE's FID, the model's length choice is what costs FID; if the gap stays, it is the motion itself.
 
 Two more views of where the mean term comes from. By caption word: for each word carried by at least
@@ -62,6 +64,7 @@ ROWS = ("real (second draw)", "VQ-VAE reconstruction", "generated (own length)",
 PHASES = (1, 2, 3, 0)   # phase_counts: whole clips of 1-3 phases, then time-ranged items (0)
 GROUPS = ("root_rot_vel", "root_lin_vel", "root_y", "ric", "rot6d", "vel", "contacts")
 WORD_MIN_ITEMS, WORD_MAX_SHARE = 40, 0.3    # the caption words the mean term is split by (module doc)
+WINDOW_MIN_FRAMES = 8                       # a third of a motion is at least this long (the whole motion if shorter)
 _WORDS = re.compile(r"[a-z]+")
 
 
@@ -139,6 +142,20 @@ def phase_counts(root, items) -> dict[str, int]:
     return out
 
 
+def thirds(motion: np.ndarray) -> list[np.ndarray]:
+    """The first, middle and last third of ``motion`` (T, D) in its own time; a third shorter than
+    ``WINDOW_MIN_FRAMES`` frames is widened to that many inside the motion (the whole motion when it is shorter)."""
+    T = len(motion)
+    out = []
+    for k in range(3):
+        s, e = round(k * T / 3), round((k + 1) * T / 3)
+        if e - s < WINDOW_MIN_FRAMES:
+            s = max(0, min(s, T - WINDOW_MIN_FRAMES))
+            e = min(T, s + WINDOW_MIN_FRAMES)
+        out.append(motion[s:e])
+    return out
+
+
 def draw_items(items, rng, batch: int = 32):
     """A shuffled whole number of batches of ``items``, each with its (caption, crop) drawn: picked, captions, crops."""
     order = rng.permutation(len(items))
@@ -189,6 +206,8 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                                      for s in range(0, len(ms), batch)])
     text_emb = embed_texts(captions)
     gt, gt_stats = emb(crops), pooled(crops)
+    by_third = lambda ms: [emb([thirds(m)[k] for m in ms]) for k in range(3)]  # noqa: E731
+    gt_thirds = by_third(crops)
     gt_frames = np.array([len(c) for c in crops], float)
     edges = np.quantile(gt_frames, [1 / 3, 2 / 3])
     third = np.digitize(gt_frames, edges, right=True)     # 0 / 1 / 2: the crop's length tercile
@@ -236,6 +255,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                      if paired and frames.std() > 0 else None,
                      "features": feature_gaps(gt_stats, ms, gen.dataset),
                      "fid_by_length": [M.fid(gt[third == k], e[e_third == k]) for k in range(3)],
+                     "fid_by_third": [M.fid(g, x) for g, x in zip(gt_thirds, by_third(ms))],
                      "mirror_corr": float(np.nanmedian([wrist_mirror_corr(m, gen.dataset)
                                                         for m, on in zip(ms, e_mirrored) if on] or [np.nan])),
                      "mirror_items": int(sum(e_mirrored))}
@@ -268,7 +288,7 @@ def table(reps: list[dict]) -> str:
              f"{'MM-Dist':>7s} {'frames':>13s} {'corr':>5s}"]
     for name in (r for r in ROWS if r in reps[0]):
         v = {k: np.mean([x[name][k] for x in reps if x[name][k] is not None] or [np.nan])
-             for k in reps[0][name] if k not in ("features", "fid_by_length", "mean_term_by_word")}
+             for k in reps[0][name] if k not in ("features", "fid_by_length", "fid_by_third", "mean_term_by_word")}
         lines.append(f"{name:34s} {v['fid']:8.4f} {v['mean_term']:8.4f} {v['cov_term']:8.4f} {v['top1']:6.3f} "
                      f"{v['mm_dist']:7.3f} {v['frames_mean']:6.1f} ± {v['frames_std']:4.1f} "
                      f"{v['frames_corr_gt']:5.2f}")
@@ -277,6 +297,11 @@ def table(reps: list[dict]) -> str:
               f"frames; about {np.mean([x['ground truth']['tercile_sizes'] for x in reps]):.0f} items each)"]
     for name in (r for r in ROWS if r in reps[0]):
         v = np.mean([x[name]["fid_by_length"] for x in reps], axis=0)
+        lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))
+    lines += ["", "FID within the first / middle / last third of each motion's own time (against the same third of the "
+              "ground truth's)"]
+    for name in (r for r in ROWS if r in reps[0]):
+        v = np.mean([x[name]["fid_by_third"] for x in reps], axis=0)
         lines.append(f"{name:34s} " + " ".join(f"{f:8.4f}" for f in v))
     if all("fid_heldout" in x[name] for x in reps for name in ROWS if name in x):
         lines += ["", f"FID on items of clips showing a held-out composition (about "

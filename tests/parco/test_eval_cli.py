@@ -143,6 +143,13 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     for name in bench.ROWS:
         row = rep[name]
         assert row["fid"] == pytest.approx(row["mean_term"] + row["cov_term"], rel=1e-9, abs=1e-12)
+        assert len(row["fid_by_third"]) == 3 and min(row["fid_by_third"]) >= 0
+    # the last third: FID of the last thirds' embeddings, as the evaluator embeds them
+    gt_crops = bench.draw_items(items, np.random.default_rng(0))[2]
+    assert rep[bench.ROWS[4]]["fid_by_third"][2] == pytest.approx(bench.M.fid(
+        ev_embed(ev, [bench.thirds(c)[2] for c in gt_crops]),
+        ev_embed(ev, [bench.thirds(c)[2] for c in bench.draw_items(other, np.random.default_rng([0, 1]))[2][
+            :built["items"]]])), rel=1e-6)
     fixed = rep["generated (ground-truth length)"]
     assert fixed["frames_mean"] == pytest.approx(rep["ground truth"]["frames_mean"])
     assert fixed["frames_corr_gt"] == pytest.approx(1.0)
@@ -187,6 +194,15 @@ def test_fid_breakdown_benchmark_runs_on_a_tiny_world(world):
     texts = [twins[0].captions[0].text] * 200 + [twins[2].captions[0].text] * 20
     got = [t.name for t in bench.caption_twins(texts, shared, np.random.default_rng(0))]
     assert set(got[:200]) == {"a", "b"} and 60 < got[:200].count("a") < 140 and set(got[200:]) == {"c"}
+
+
+def test_fid_breakdown_thirds_cover_the_motion_in_its_own_time():
+    bench = _fid_breakdown()
+    m = np.arange(30)[:, None] * np.ones((1, 3))
+    assert [w[:, 0].tolist() for w in bench.thirds(m)] == [list(range(0, 10)), list(range(10, 20)), list(range(20, 30))]
+    short = bench.thirds(m[:12])                    # thirds of 4 frames are widened to 8, inside the motion
+    assert [(w[0, 0], len(w)) for w in short] == [(0, 8), (4, 8), (4, 8)]
+    assert all(len(w) == 5 for w in bench.thirds(m[:5]))            # shorter than 8: the whole motion
 
 
 def test_fid_breakdown_phase_counts_come_from_the_corpus_labels(tmp_path):
