@@ -213,6 +213,12 @@ class Sampling:
     def resolved(self) -> bool:
         return None not in (self.top_k, self.stop, self.guidance, self.contrast, self.mirror, self.draw)
 
+    @property
+    def draw_scale(self) -> float | None:
+        """The draw-guidance scale the sampler is given: None for the plain guided draw (draw unset or at the
+        guidance scale, no tokens weighed, or greedy decoding)."""
+        return None if self.greedy or self.draw in (None, self.guidance) or self.draw_tokens == 0 else self.draw
+
     def resolve(self, extra: dict | None, name: str = "", official: bool = False) -> "Sampling":
         """Every None filled (see the class doc). ``PromptError`` when guidance other than 1 is asked of a model
         trained without null conditions (``extra["cond_drop"]`` absent or 0), mirror coupling of one without a mirror
@@ -266,7 +272,7 @@ class Sampling:
         ``mirror``."""
         if not self.resolved:
             raise ValueError(f"{self} is not resolved (Sampling.resolve)")
-        draw = None if self.greedy or self.draw == self.guidance or self.draw_tokens == 0 else self.draw
+        draw = self.draw_scale
         return {"greedy": self.greedy, "top_k": self.top_k or None, "temperature": self.temperature,
                 "stop": self.stop, "guidance": self.guidance, "contrast": self.contrast, "draw_guidance": draw,
                 "draw_tokens": self.draw_tokens if draw is not None else None}
@@ -304,7 +310,7 @@ class Sampling:
         """What differs from the official sampler, e.g. "guidance 3, stop mean, top-k 10" ("" when nothing; top-k and
         temperature only for categorical sampling, greedy decoding ignores them)."""
         draws = not self.greedy
-        draw = "" if self.draw in (None, self.guidance) or self.draw_tokens == 0 or not draws else \
+        draw = "" if self.draw_scale is None else \
             f"draw guidance {self.draw:g}" + ("" if self.draw_tokens is None else f" for {self.draw_tokens} tokens")
         parts = [f"guidance {self.guidance:g}" if self.guidance not in (None, 1.0) else "",
                  f"stop {self.stop}" if self.stop not in (None, DEFAULT_STOP) else "",
