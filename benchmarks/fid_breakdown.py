@@ -206,7 +206,7 @@ def replication(evaluator, items, vq: S.VQReconSource, gen: S.CheckpointGenerato
                                      for s in range(0, len(ms), batch)])
     text_emb = embed_texts(captions)
     gt, gt_stats = emb(crops), pooled(crops)
-    by_third = lambda ms: [emb([thirds(m)[k] for m in ms]) for k in range(3)]  # noqa: E731
+    by_third = lambda ms: [emb(list(w)) for w in zip(*(thirds(m) for m in ms))]  # noqa: E731  (each motion cut once)
     gt_thirds = by_third(crops)
     gt_frames = np.array([len(c) for c in crops], float)
     edges = np.quantile(gt_frames, [1 / 3, 2 / 3])
