@@ -26,6 +26,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (use 1 on a shared CPU: OpenMP spinning makes 2+ threads far slower)")
     p.add_argument("--no-amp", dest="amp", action="store_false", help="disable bf16 autocast on CUDA")
+    p.add_argument("--cpu-amp", action="store_true",
+                   help="bf16 autocast on CPU too: about 2x faster a step on CPUs with native bf16 (AVX512-BF16, "
+                        "AMX), slower on others (benchmarks/train_step.py compares both on this machine)")
     p.add_argument("--no-progress", dest="progress", action="store_false")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a model-config field of the preset (repeatable), e.g. --set width=32")

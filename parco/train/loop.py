@@ -6,7 +6,9 @@
   milestones <= steps since warm-up)``.
 * ``Dist`` — ``torchrun`` environment (RANK / WORLD_SIZE / LOCAL_RANK); NCCL on CUDA,
   gloo on CPU; a single process when the variables are absent.
-* ``autocast`` — bf16 autocast on CUDA only (no gradient scaler needed); a no-op on CPU.
+* ``autocast`` — bf16 autocast (no gradient scaler needed): on CUDA unless disabled, on CPU only when asked
+  (``cpu=True``: about 2 x per step on CPUs with native bf16, AVX512-BF16 or AMX; slower on others, so
+  ``cpu_bf16_native`` says which this one is).
 * ``CSVLog`` — append-only CSV, one row per event, header fixed by the first row.
 * ``RunState`` — step and best validation metric (saved by ``parco.train.run_io``).
 * ``step_rng`` — every step draws its data from ``Generator([seed, rank, step])`` and
@@ -105,10 +107,29 @@ class Dist:
             torch.distributed.destroy_process_group()
 
 
-def autocast(device: torch.device, enabled: bool):
+def autocast(device: torch.device, enabled: bool, *, cpu: bool = False):
+    """bf16 autocast for a training step: on CUDA when ``enabled``, on CPU when ``enabled and cpu``."""
     if enabled and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
+    if enabled and cpu and device.type == "cpu":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def cpu_bf16_native() -> bool | None:
+    """Whether this CPU computes bf16 natively (oneDNN's check: AVX512-BF16 or AMX); None when torch cannot say."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return None
+
+
+def warn_cpu_amp(device: torch.device, cpu_amp: bool) -> None:
+    """One stderr line when ``--cpu-amp`` is asked for on a CPU without native bf16 (it runs, only slower)."""
+    if cpu_amp and device.type == "cpu" and cpu_bf16_native() is False:
+        import sys
+        print("warning: --cpu-amp: this CPU has no native bf16 (AVX512-BF16 or AMX), so bf16 autocast is "
+              "likely slower than float32 here; drop --cpu-amp", file=sys.stderr)
 
 
 class CSVLog:

@@ -68,6 +68,7 @@ class T2MTrainConfig:
     device: str = "auto"
     threads: int | None = None  # torch CPU threads (1 is fastest on a shared, oversubscribed CPU)
     amp: bool = True
+    cpu_amp: bool = False      # bf16 autocast on CPU too (loop.autocast; ~2x on CPUs with native bf16)
     progress: bool = True
 
 
@@ -224,6 +225,8 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
     from parco.transformer import ParCoTransformer
 
     dist = loop.Dist.setup(cfg.device, cfg.threads)
+    if dist.is_main:
+        loop.warn_cpu_amp(dist.device, cfg.cpu_amp)
     run = RunDir(cfg.out, "t2m", cfg, is_main=dist.is_main)
     bundle = load_bundle(cfg.vq, with_transformer=False)
     encoder = build_text_encoder({"kind": cfg.text_encoder, "side": cfg.side, "phases": cfg.phases,
@@ -281,7 +284,7 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
             cond = cond.masked_fill(torch.from_numpy(rng.random(cfg.batch) < cfg.cond_drop)[:, None], 0.0)
         lr = loop.lr_at(step, cfg.lr, milestones=cfg.milestones, gamma=cfg.gamma)
         loop.set_lr(opt, lr)
-        with loop.autocast(dist.device, cfg.amp):
+        with loop.autocast(dist.device, cfg.amp, cpu=cfg.cpu_amp):
             logits = net(inp.to(dist.device), cond.to(dist.device))
         loss, per_part = t2m_loss(logits, tgt.to(dist.device), vocab.pad)
         opt.zero_grad(set_to_none=True)

@@ -48,6 +48,7 @@ class VQTrainConfig:
     device: str = "auto"
     threads: int | None = None  # torch CPU threads (1 is fastest on a shared, oversubscribed CPU)
     amp: bool = True
+    cpu_amp: bool = False      # bf16 autocast on CPU too (loop.autocast; ~2x on CPUs with native bf16)
     progress: bool = True
     limit: int | None = None  # use at most this many clips per split (quick runs)
     init: str | None = None   # start from this checkpoint's VQ-VAE weights and codebooks (fresh optimiser)
@@ -134,6 +135,8 @@ def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
     if cfg.freeze_encoder and not cfg.init:
         raise ParcoError("--freeze-encoder trains the decoders of a trained VQ-VAE: pass --init CKPT")
     dist = loop.Dist.setup(cfg.device, cfg.threads)
+    if dist.is_main:
+        loop.warn_cpu_amp(dist.device, cfg.cpu_amp)
     train = load_split(cfg.data, "train", min_frames=cfg.window, limit=cfg.limit)
     val = load_split(cfg.data, "val", min_frames=cfg.window, limit=cfg.limit)
     run = RunDir(cfg.out, "vq", cfg, is_main=dist.is_main)
@@ -179,7 +182,7 @@ def train_vq(cfg: VQTrainConfig, *, resume: bool = False) -> Path:
         parts = to_parts(random_batch(train, rng, cfg.batch, cfg.window), train.kind, cfg.partition, dist.device)
         lr = loop.lr_at(step, cfg.lr, warmup=cfg.warmup, milestones=cfg.milestones, gamma=cfg.gamma)
         loop.set_lr(opt, lr)
-        with loop.autocast(dist.device, cfg.amp):
+        with loop.autocast(dist.device, cfg.amp, cpu=cfg.cpu_amp):
             _, losses = net(parts)
         opt.zero_grad(set_to_none=True)
         losses.total.backward()

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from parco.train.loop import CSVLog, lr_at
+from parco.train.loop import CSVLog, autocast, lr_at
 from parco.train.t2m_data import Vocab, build_target, drop_edge_token, item_picker, make_batch, t2m_loss
 
 V = Vocab(512)
@@ -152,3 +152,25 @@ def test_trimming_all_pad_tail_leaves_loss_and_gradients_unchanged():
     (full_shape, full_loss, full_grad), (trim_shape, trim_loss, trim_grad) = results
     assert full_shape == (3, 6, 50) and trim_shape == (3, 6, 7)  # longest: 7 codes + End = 8 targets
     assert torch.allclose(full_loss, trim_loss, atol=1e-6) and torch.allclose(full_grad, trim_grad, atol=1e-6)
+
+
+@pytest.mark.parametrize(("enabled", "cpu", "dtype"), [(True, True, torch.bfloat16), (True, False, torch.float32),
+                                                      (False, True, torch.float32)])
+def test_cpu_autocast_only_when_asked(enabled, cpu, dtype):
+    """``--cpu-amp`` (``cpu=True``) turns bf16 autocast on for a CPU step; without it a CPU step stays float32, as
+    does ``--no-amp`` with it."""
+    lin = torch.nn.Linear(8, 4)
+    with autocast(torch.device("cpu"), enabled, cpu=cpu):
+        y = lin(torch.randn(3, 8))
+    assert y.dtype == dtype and lin.weight.dtype == torch.float32  # master weights stay float32
+
+
+@pytest.mark.parametrize(("native", "warned"), [(False, True), (True, False), (None, False)])
+def test_cpu_amp_warns_once_where_bf16_is_not_native(monkeypatch, capsys, native, warned):
+    from parco.train import loop
+
+    monkeypatch.setattr(loop, "cpu_bf16_native", lambda: native)
+    loop.warn_cpu_amp(torch.device("cpu"), True)
+    loop.warn_cpu_amp(torch.device("cpu"), False)
+    err = capsys.readouterr().err
+    assert (len(err.splitlines()) == 1 and "no native bf16" in err) if warned else err == ""

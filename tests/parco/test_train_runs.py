@@ -261,6 +261,33 @@ def test_ddp_two_cpu_processes_gloo(trained, tmp_path):
     assert load_bundle(out / "last").extra["step"] == 6
 
 
+def test_t2m_cpu_bf16_autocast_trains_and_resumes_exactly(trained):
+    """``cpu_amp`` (``--cpu-amp``): the loss falls, a resumed run repeats the uninterrupted one bit for bit, and the
+    weights differ from the float32 run's (the steps did run in bf16)."""
+    root, data, _ = trained
+    cfg = lambda name, iters: T2MTrainConfig(**{**_t2m_cfg(root, data, name, iters).__dict__, "cpu_amp": True})
+    straight = train_t2m(cfg("bf_straight", 20))
+    train_t2m(cfg("bf_resumed", 10))
+    resumed = train_t2m(cfg("bf_resumed", 20), resume=True)
+    fp32 = train_t2m(_t2m_cfg(root, data, "bf_fp32", 20))
+    a, b, f = (load_bundle(r / "last").transformer.state_dict() for r in (straight, resumed, fp32))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], f[k]) for k in a)
+    val = _rows(straight / "val.csv")
+    assert float(val[-1]["val_loss"]) < float(val[0]["val_loss"]) - 1.0
+    assert '"cpu_amp": true' in (straight / "train_config.json").read_text()
+
+
+def test_cli_cpu_amp_flag_reaches_both_trainers():
+    from parco.train.cli import _fields, build_parser
+
+    parser = build_parser("parco train")
+    base = ["--data", "D", "--out", "O"]
+    for stage, cls, extra in (("vq", VQTrainConfig, []), ("t2m", T2MTrainConfig, ["--vq", "V", "--tokens", "T"])):
+        on, off = (parser.parse_args([stage, *base, *extra, *flag]) for flag in (["--cpu-amp"], []))
+        assert _fields(cls, on)["cpu_amp"] is True and _fields(cls, off)["cpu_amp"] is False
+
+
 @pytest.mark.gpu
 def test_t2m_on_cuda_with_bf16_autocast(trained):
     root, data, _ = trained
