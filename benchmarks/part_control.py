@@ -7,7 +7,10 @@ are generated and judged by the part classifier. One row per (checkpoint, guidan
 values and their mean, the per-part accuracies, and the part accuracy by the prompt's number of
 temporal phases (``parco.text.phase_texts``: "X, then Y" has two) with the extra actions per prompt.
 Seeds and prompts are the same in every row, so rows compare side by side (model selection here
-uses this, not the val loss: docs/results.md, "Session 7").
+uses this, not the val loss: docs/results.md, "Session 7"). A sampling flag left out takes each
+checkpoint's recommended value (``model_zoo.Sampling.resolve``: what ``parco run`` samples with, as in
+``parco eval`` and ``benchmarks/fid_breakdown.py``); the official sampler is ``--guidance 1 --stop any
+--top-k 0 --side-contrast 0 --mirror-arms 0``. Each row names the values it ran with.
 
     python benchmarks/part_control.py --dataset /tmp/emb/corpus [--checkpoint A B ...] \\
         [--guidance 2.5,4] [--stop any,mean] [--top-k 0,10] [--side-contrast 0,1] [--seeds 0,1,2] [--prompts 400] \\
@@ -47,7 +50,8 @@ def by_phase(rows: list[dict]) -> dict[int, dict]:
 
 def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompts: int, n_lr: int, classifier: str,
             log) -> list[dict]:
-    """One row per ``model_zoo.Sampling`` of ``samplings`` (their None fields: the official values)."""
+    """One row per ``model_zoo.Sampling`` of ``samplings`` (their None fields: the checkpoint's recommended values,
+    as ``parco run`` and ``parco eval`` resolve them; the row records the resolved values)."""
     import torch
 
     from parco.eval import part_control as PC
@@ -62,7 +66,7 @@ def measure(ckpt: str, samplings: list, seeds: list[int], dataset: str, n_prompt
     pool = PC.left_right_pool(dataset, test)
     encoder, rows = None, []
     for how in samplings:
-        gen = CheckpointGenerator(bundle, encoder=encoder, sampling=how)
+        gen = CheckpointGenerator(bundle, encoder=encoder, sampling=how, official=False)
         encoder = gen.encoder
         g, stop, k, m = gen.sampling.guidance, gen.sampling.stop, gen.sampling.top_k, gen.sampling.contrast
         row = {"checkpoint": ckpt, "guidance": g, "stop": stop, "top_k": k, "contrast": m,
@@ -121,20 +125,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", nargs="+", default=["parco/assets/default"])
     ap.add_argument("--dataset", required=True, help="a corpus folder with labels and a held-out list")
-    ap.add_argument("--guidance", type=_floats, default=[2.5], help="comma-separated scales (default 2.5)")
-    ap.add_argument("--stop", type=lambda v: v.split(","), default=["any"],
-                    help="comma-separated stop rules, any (official, default) and/or mean")
-    ap.add_argument("--top-k", type=_ints, default=[0],
-                    help="comma-separated top-k values, 0 = sample from every code (default 0)")
-    ap.add_argument("--side-contrast", type=_floats, default=[0.0],
-                    help="comma-separated side-contrast scales, 0 = off (default 0)")
-    ap.add_argument("--mirror-arms", type=_floats, default=[0.0],
-                    help="comma-separated mirror-coupling scales of the arms (parco.mirror), 0 = off (default 0)")
+    rec = "(default: each checkpoint's recommended value, what parco run samples with)"
+    ap.add_argument("--guidance", type=_floats, default=[None], help=f"comma-separated scales, 1 = off {rec}")
+    ap.add_argument("--stop", type=lambda v: v.split(","), default=[None],
+                    help=f"comma-separated stop rules, any (official) and/or mean {rec}")
+    ap.add_argument("--top-k", type=_ints, default=[None],
+                    help=f"comma-separated top-k values, 0 = sample from every code {rec}")
+    ap.add_argument("--side-contrast", type=_floats, default=[None],
+                    help=f"comma-separated side-contrast scales, 0 = off {rec}")
+    ap.add_argument("--mirror-arms", type=_floats, default=[None],
+                    help=f"comma-separated mirror-coupling scales of the arms (parco.mirror), 0 = off {rec}")
     ap.add_argument("--draw-tokens", type=_ints, default=[None],
-                    help="comma-separated token counts the draw guidance weighs (default: every token)")
+                    help=f"comma-separated token counts the draw guidance weighs, 50 = every token {rec}")
     ap.add_argument("--draw-guidance", type=_floats, default=[None],
-                    help="comma-separated draw-guidance scales (parco.sampling, 'Draw guidance'; default: the plain "
-                         "guided draw)")
+                    help=f"comma-separated draw-guidance scales (parco.sampling, 'Draw guidance') {rec}")
     ap.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
     ap.add_argument("--prompts", type=int, default=400, help="held-out prompts per seed (default 400)")
     ap.add_argument("--left-right", type=int, default=100, help="left-right pairs per seed (0 = skip; default 100)")
