@@ -112,15 +112,18 @@ class EMAResetQuantizer(nn.Module):
             raise ValueError(f"quantizer expects {self.code_dim} channels, got z of shape {tuple(z.shape)}")
         x = z.permute(0, 2, 1).reshape(-1, d).float()                   # (B*L, D)
         update = self.training and not self.frozen
-        if update and not bool(self.initialized):
-            self._init_codebook(x.detach())
-        idx = self.quantize(x)
-        x_q = F.embedding(idx, self.codebook)                          # looked up before the EMA update
-        if update:
-            perplexity = self._ema_update(x.detach(), idx)
-        else:
-            perplexity = _perplexity(torch.bincount(idx, minlength=self.codebook_size).to(x.dtype))
-        commit = F.mse_loss(x, x_q.detach())
+        # float32 under a bf16 autocast too (training's --amp / --cpu-amp): bf16 distances would pick other codes
+        # and bf16 sums would round the EMA statistics
+        with torch.autocast(x.device.type, enabled=False):
+            if update and not bool(self.initialized):
+                self._init_codebook(x.detach())
+            idx = self.quantize(x)
+            x_q = F.embedding(idx, self.codebook)                      # looked up before the EMA update
+            if update:
+                perplexity = self._ema_update(x.detach(), idx)
+            else:
+                perplexity = _perplexity(torch.bincount(idx, minlength=self.codebook_size).to(x.dtype))
+            commit = F.mse_loss(x, x_q.detach())
         x_st = x + (x_q - x).detach()
         quantized = x_st.view(b, length, d).permute(0, 2, 1).contiguous().to(z.dtype)
         return QuantizerOutput(quantized, idx.view(b, length), commit, perplexity)

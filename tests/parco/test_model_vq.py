@@ -60,6 +60,27 @@ def test_quantizer_first_training_batch_initialises_then_ema_moves_codes():
     assert set(q.state_dict()) == {"codebook"}                 # EMA state is not saved (official)
 
 
+def test_quantizer_runs_in_float32_under_bf16_autocast():
+    """Training under --amp / --cpu-amp: the code choice and the EMA statistics are the float32 ones (bf16 distances
+    of nearby codes pick other codes; bf16 sums round the running means)."""
+    torch.manual_seed(0)
+    z = torch.randn(4, 16, 64)
+    ref, amp = EMAResetQuantizer(512, 16, mu=0.99), EMAResetQuantizer(512, 16, mu=0.99)
+    first = torch.randn(4, 16, 256)
+    for q in (ref, amp):
+        q.train()
+        torch.manual_seed(1)
+        q(first)                                              # the same first-batch initialisation
+    torch.manual_seed(2)                                      # the same dead-code reset rows
+    out_ref = ref(z)
+    torch.manual_seed(2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out_amp = amp(z)
+    assert torch.equal(out_ref.indices, out_amp.indices)
+    assert torch.equal(ref.codebook, amp.codebook) and torch.equal(ref.code_sum, amp.code_sum)
+    assert out_amp.quantized.dtype == torch.float32 and torch.equal(out_ref.quantized, out_amp.quantized)
+
+
 def test_quantizer_warm_start_keeps_a_loaded_codebook_through_the_first_step():
     torch.manual_seed(0)
     src = EMAResetQuantizer(8, 4, mu=0.99)
