@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         r = run_stage(stage, args)
         print(f"{r['stage']:<6} {r['params']:>10,} {r['median_s']['float32']:>15.3f} {r['median_s']['bf16']:>12.3f} "
               f"{r['speedup']:>8.2f}x {r['loss']['float32']:>13.4f} {r['loss']['bf16']:>10.4f} "
-              f"{r["loss_rel_diff"]:>10.1e}")
+              f"{r['loss_rel_diff']:>10.1e}")
         if not all(np.isfinite(v) for v in r["loss"].values()):
             print(f"FAIL {stage}: a loss is not finite", file=sys.stderr)
             ok = False

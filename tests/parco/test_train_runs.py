@@ -370,3 +370,25 @@ def test_resume_refuses_a_state_of_another_layout():
     named = legacy | {"param_names": _param_names(old, opt)}
     with pytest.raises(ResumeError, match="does not match"):
         _match_names(named, _param_names(bigger, bigger_opt), Path("state.pt"))
+
+
+def test_train_step_benchmark_compares_both_precisions(capsys):
+    """benchmarks/train_step.py on small shapes: one row per stage with both precisions' times and losses; an
+    unreachable --expect-speedup makes it exit non-zero (the check can fail)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "train_step.py"
+    spec = importlib.util.spec_from_file_location("train_step", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    small = ["--steps", "1", "--warmup", "0", "--batch", "2", "--d-model", "32", "--layers", "1", "--heads", "4"]
+    threads = torch.get_num_threads()
+    try:
+        assert bench.main(small) == 0
+        rows = [ln.split() for ln in capsys.readouterr().out.splitlines() if ln.startswith(("t2m", "vq"))]
+        assert [r[0] for r in rows] == ["t2m", "vq"]
+        for r in rows:
+            assert float(r[2]) > 0 and float(r[3]) > 0 and r[4].endswith("x") and float(r[7]) < 1e-2
+        assert bench.main(small + ["--stage", "t2m", "--expect-speedup", "1000"]) == 1
+    finally:
+        torch.set_num_threads(threads)
