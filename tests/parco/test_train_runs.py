@@ -83,14 +83,19 @@ def test_t2m_resume_repeats_uninterrupted_run(trained):
     assert [r["step"] for r in _rows(resumed / "train.csv")] == [r["step"] for r in _rows(straight / "train.csv")]
 
 
+def _straight_resumed_plain(root: Path, data: Path, tag: str, **change):
+    """Three 20-step runs: straight and resumed after 10 steps (both with ``change``), and plain (without it); their
+    run directories and last weights."""
+    cfg = lambda name, iters: T2MTrainConfig(**{**_t2m_cfg(root, data, name, iters).__dict__, **change})  # noqa: E731
+    runs = [train_t2m(cfg(f"{tag}_straight", 20))]
+    train_t2m(cfg(f"{tag}_resumed", 10))
+    runs += [train_t2m(cfg(f"{tag}_resumed", 20), resume=True), train_t2m(_t2m_cfg(root, data, f"{tag}_plain", 20))]
+    return runs, [load_bundle(r / "last").transformer.state_dict() for r in runs]
+
+
 def test_t2m_token_weighted_draws_resume_exactly_and_change_the_batches(trained):
     root, data, _ = trained
-    cfg = lambda name, iters: T2MTrainConfig(**{**_t2m_cfg(root, data, name, iters).__dict__, "sample_weight": "tokens"})
-    straight = train_t2m(cfg("tw_straight", 20))
-    train_t2m(cfg("tw_resumed", 10))
-    resumed = train_t2m(cfg("tw_resumed", 20), resume=True)
-    uniform = train_t2m(_t2m_cfg(root, data, "tw_uniform", 20))
-    a, b, u = (load_bundle(r / "last").transformer.state_dict() for r in (straight, resumed, uniform))
+    (straight, _, _), (a, b, u) = _straight_resumed_plain(root, data, "tw", sample_weight="tokens")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not all(torch.equal(a[k], u[k]) for k in a)
     assert '"sample_weight": "tokens"' in (straight / "train_config.json").read_text()
@@ -265,12 +270,7 @@ def test_t2m_cpu_bf16_autocast_trains_and_resumes_exactly(trained):
     """``cpu_amp`` (``--cpu-amp``): the loss falls, a resumed run repeats the uninterrupted one bit for bit, and the
     weights differ from the float32 run's (the steps did run in bf16)."""
     root, data, _ = trained
-    cfg = lambda name, iters: T2MTrainConfig(**{**_t2m_cfg(root, data, name, iters).__dict__, "cpu_amp": True})
-    straight = train_t2m(cfg("bf_straight", 20))
-    train_t2m(cfg("bf_resumed", 10))
-    resumed = train_t2m(cfg("bf_resumed", 20), resume=True)
-    fp32 = train_t2m(_t2m_cfg(root, data, "bf_fp32", 20))
-    a, b, f = (load_bundle(r / "last").transformer.state_dict() for r in (straight, resumed, fp32))
+    (straight, _, _), (a, b, f) = _straight_resumed_plain(root, data, "bf", cpu_amp=True)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not all(torch.equal(a[k], f[k]) for k in a)
     val = _rows(straight / "val.csv")
