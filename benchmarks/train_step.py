@@ -11,8 +11,8 @@ has native bf16 (``parco.train.loop.cpu_bf16_native``: AVX512-BF16 or AMX; witho
 emulated and slower, and the trainers warn).
 
 The batches are random code ids / random features of the real shapes (batch 64, 50 tokens per
-part; VQ windows of 64 frames of the 263-d HumanML3D features), because a step's cost depends on
-shapes, not values. The exit status is non-zero when a precision's losses are not finite, or when
+part, the embedded model's MiniLM condition with side and three phase slots; VQ windows of 64 frames
+of the 263-d HumanML3D features), because a step's cost depends on shapes, not values. The exit status is non-zero when a precision's losses are not finite, or when
 ``--expect-speedup X`` is given and bf16 is less than X times faster.
 
     python benchmarks/train_step.py [--stage t2m,vq] [--steps 8] [--warmup 2] [--threads 1]
@@ -42,10 +42,12 @@ PRECISIONS = ("float32", "bf16")
 
 
 def _t2m_case(args: argparse.Namespace):
+    from parco.text import MiniLMEncoder, side_dim
     from parco.transformer import ParCoTransformer
 
+    cond_dim = side_dim("slots", MiniLMEncoder.base_dim, phases=3)  # the embedded model's condition
     cfg = TransformerConfig.preset("small", d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
-                                   codebook_size=512, cond_dim=384 + 6)
+                                   codebook_size=512, cond_dim=cond_dim)
     torch.manual_seed(args.seed)
     model = ParCoTransformer(cfg)
     vocab = Vocab(cfg.codebook_size)
@@ -56,9 +58,9 @@ def _t2m_case(args: argparse.Namespace):
         inp, tgt = make_batch(codes, rng, vocab, block_size=cfg.block_size, pkeep=0.6)
         return inp, torch.from_numpy(rng.standard_normal((args.batch, cfg.cond_dim)).astype(np.float32)), tgt
 
-    def loss(net, b):
+    def loss(net, b, bf16: bool):
         inp, cond, tgt = b
-        with loop.autocast(torch.device("cpu"), True, cpu=net.bf16):
+        with loop.autocast(torch.device("cpu"), True, cpu=bf16):
             logits = net(inp, cond)
         return t2m_loss(logits, tgt, vocab.pad)[0]
 
@@ -66,7 +68,7 @@ def _t2m_case(args: argparse.Namespace):
 
 
 def _vq_case(args: argparse.Namespace):
-    from parco.train.source import split_parts
+    from parco.train.vq import to_parts
 
     cfg = VQConfig.preset("small")
     torch.manual_seed(args.seed)
@@ -74,11 +76,10 @@ def _vq_case(args: argparse.Namespace):
     rng = np.random.default_rng(args.seed)
 
     def batch():
-        x = torch.from_numpy(rng.standard_normal((args.batch, 64, 263)).astype(np.float32))
-        return {k: v.contiguous() for k, v in split_parts(x, "humanml3d", cfg.parts).items()}
+        return to_parts(rng.standard_normal((args.batch, 64, 263)), "humanml3d", cfg.parts, "cpu")
 
-    def loss(net, b):
-        with loop.autocast(torch.device("cpu"), True, cpu=net.bf16):
+    def loss(net, b, bf16: bool):
+        with loop.autocast(torch.device("cpu"), True, cpu=bf16):
             _, losses = net(b)
         return losses.total
 
@@ -92,10 +93,8 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
     model, make, loss_of = CASES[stage](args)
     nets, opts = {}, {}
     for prec in PRECISIONS:
-        net = copy.deepcopy(model).train()
-        net.bf16 = prec == "bf16"
-        nets[prec] = net
-        opts[prec] = torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.5, 0.9), weight_decay=1e-6)
+        nets[prec] = copy.deepcopy(model).train()
+        opts[prec] = torch.optim.AdamW(nets[prec].parameters(), lr=1e-4, betas=(0.5, 0.9), weight_decay=1e-6)
     times: dict[str, list[float]] = {p: [] for p in PRECISIONS}
     last: dict[str, float] = {}
     for step in range(args.warmup + args.steps):
@@ -103,7 +102,7 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
         for prec in PRECISIONS:
             torch.manual_seed(args.seed + step)  # the same dropout masks in both
             t0 = time.perf_counter()
-            loss = loss_of(nets[prec], b)
+            loss = loss_of(nets[prec], b, prec == "bf16")
             opts[prec].zero_grad(set_to_none=True)
             loss.backward()
             opts[prec].step()

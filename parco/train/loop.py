@@ -20,6 +20,7 @@ import contextlib
 import csv
 import io
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,7 +128,6 @@ def cpu_bf16_native() -> bool | None:
 def warn_cpu_amp(device: torch.device, cpu_amp: bool) -> None:
     """One stderr line when ``--cpu-amp`` is asked for on a CPU without native bf16 (it runs, only slower)."""
     if cpu_amp and device.type == "cpu" and cpu_bf16_native() is False:
-        import sys
         print("warning: --cpu-amp: this CPU has no native bf16 (AVX512-BF16 or AMX), so bf16 autocast is "
               "likely slower than float32 here; drop --cpu-amp", file=sys.stderr)
 
