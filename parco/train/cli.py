@@ -119,6 +119,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     t2m.add_argument("--milestones", type=_ints, default=(150_000,))
     t2m.add_argument("--gamma", type=float, default=0.05)
     t2m.add_argument("--pkeep", type=float, default=0.4)
+    t2m.add_argument("--self-feed", type=float, default=0.0,
+                     help="scheduled sampling (not in the paper): probability that an input code is replaced by "
+                          "the model's own draw for that position (one extra no-grad pass per step; the Mask "
+                          "corruption of --pkeep is applied after it; official: 0)")
+    t2m.add_argument("--self-feed-top-k", type=int, default=5, help="--self-feed draws among the model's top-k "
+                                                                    "codes (0: all codes)")
     t2m.add_argument("--drop-p", type=float, default=1 / 3)
     t2m.add_argument("--val-every", type=int, default=10_000)
     t2m.add_argument("--log-every", type=int, default=100)
@@ -139,6 +145,9 @@ def main(args: argparse.Namespace) -> int:
             raise ParcoError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if not 0.0 <= getattr(args, "cond_drop", 0.0) < 1.0:
         raise ParcoError(f"--cond-drop must be in [0, 1), got {args.cond_drop}; 0.1 is usual for guidance")
+    if not 0.0 <= getattr(args, "self_feed", 0.0) <= 1.0 or getattr(args, "self_feed_top_k", 0) < 0:
+        raise ParcoError(f"--self-feed must be in [0, 1] and --self-feed-top-k >= 0, got {args.self_feed} and "
+                         f"{args.self_feed_top_k}; 0.3 with top-k 5 is a start")
     if args.stage == "vq":
         from parco.train.vq import VQTrainConfig, train_vq
 

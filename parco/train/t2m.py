@@ -31,7 +31,8 @@ from parco.train.ckpt import load_bundle, save_bundle
 from parco.train.run_io import RunDir
 from parco.data.layout import dataset_fps
 from parco.train.source import load_split
-from parco.train.t2m_data import Vocab, item_picker, make_batch, t2m_loss, token_accuracy
+from parco.train.t2m_data import (Vocab, item_picker, make_batch, mask_inputs, self_feed, t2m_loss,
+                                  token_accuracy)
 from parco.train.tokenize import load_tokens, tokens_path
 
 
@@ -58,6 +59,8 @@ class T2MTrainConfig:
     milestones: tuple[int, ...] = (150_000,)
     gamma: float = 0.05
     pkeep: float = 0.4
+    self_feed: float = 0.0         # scheduled sampling: P(a kept input code -> the model's own draw) (t2m_data)
+    self_feed_top_k: int = 5       # that draw among the model's top-k codes (0: all codes)
     drop_p: float = 1 / 3
     seed: int = 123
     val_every: int = 10_000
@@ -173,6 +176,19 @@ def validate(model, items: Items, feats: torch.Tensor, vocab: Vocab, cfg: T2MTra
     return out
 
 
+@torch.no_grad()
+def fed_inputs(model, inp: torch.Tensor, cond: torch.Tensor, rng, vocab: Vocab, cfg: T2MTrainConfig,
+               device) -> np.ndarray:
+    """``cfg.self_feed`` of the clean input's codes replaced by the model's own draws (t2m_data.self_feed),
+    from one pass in eval mode (no dropout) under the run's precision."""
+    was = model.training
+    model.eval()
+    with loop.autocast(device, cfg.amp, cpu=cfg.cpu_amp):
+        logits = model(inp.to(device), cond.to(device))
+    model.train(was)
+    return self_feed(inp.numpy(), logits, rng, vocab, cfg.self_feed, cfg.self_feed_top_k)
+
+
 def init_transformer(path: str, model, spec: dict) -> None:
     """Copy the transformer weights of checkpoint ``path`` into ``model`` (same config, strict).
 
@@ -278,10 +294,13 @@ def train_t2m(cfg: T2MTrainConfig, *, resume: bool = False) -> Path:
         pick = pick_items(rng, cfg.batch)
         cap = [train.captions[i][int(rng.integers(0, len(train.captions[i])))] for i in pick]
         inp, tgt = make_batch([train.codes[i] for i in pick], rng, vocab, block_size=t_cfg.block_size,
-                              drop_p=cfg.drop_p, pkeep=cfg.pkeep, trim=True)
+                              drop_p=cfg.drop_p, pkeep=1.0 if cfg.self_feed > 0 else cfg.pkeep, trim=True)
         cond = feats[cap]
         if cfg.cond_drop > 0:  # drawn after the batch, so a run without it keeps its batches
             cond = cond.masked_fill(torch.from_numpy(rng.random(cfg.batch) < cfg.cond_drop)[:, None], 0.0)
+        if cfg.self_feed > 0:  # the model's own draws on the clean input, then the Mask corruption
+            inp = torch.from_numpy(mask_inputs(fed_inputs(model, inp, cond, rng, vocab, cfg, dist.device),
+                                               rng, vocab, cfg.pkeep))
         lr = loop.lr_at(step, cfg.lr, milestones=cfg.milestones, gamma=cfg.gamma)
         loop.set_lr(opt, lr)
         with loop.autocast(dist.device, cfg.amp, cpu=cfg.cpu_amp):

@@ -94,14 +94,47 @@ def make_batch(samples: list[np.ndarray], rng: np.random.Generator, vocab: Vocab
     loss, the loss and its gradients are unchanged, and the step costs less.
     """
     tgt = np.stack([build_target(drop_edge_token(s, rng, drop_p), vocab, block_size) for s in samples])
-    inp = tgt[:, :, :-1].copy()
-    if pkeep < 1.0:
-        keep = rng.random(inp.shape) < pkeep  # independent per sample, part and position
-        inp[~keep] = vocab.mask
+    inp = mask_inputs(tgt[:, :, :-1].copy(), rng, vocab, pkeep)
     if trim:
         n = int((tgt != vocab.pad).any(axis=(0, 1)).nonzero()[0].max()) + 1
         inp, tgt = inp[:, :, :n - 1], tgt[:, :, :n]
     return torch.from_numpy(np.ascontiguousarray(inp)), torch.from_numpy(np.ascontiguousarray(tgt))
+
+
+def mask_inputs(inp: np.ndarray, rng: np.random.Generator, vocab: Vocab, pkeep: float) -> np.ndarray:
+    """Keep each input id with probability ``pkeep``, else Mask (independent per sample, part and
+    position); ``inp`` is changed in place and returned. ``pkeep >= 1`` draws nothing."""
+    if pkeep < 1.0:
+        inp[rng.random(inp.shape) >= pkeep] = vocab.mask
+    return inp
+
+
+def self_feed(inp: np.ndarray, logits: torch.Tensor, rng: np.random.Generator, vocab: Vocab, p: float,
+              top_k: int = 0) -> np.ndarray:
+    """Parallel scheduled sampling (a project option, not in the paper): each code of the clean
+    teacher-forcing input is replaced, with probability ``p``, by a code drawn from the model's own
+    prediction for that position, so training sees the kind of wrong context sampling feeds back.
+
+    Args:
+        inp: (B, P, T) int64 clean input ids (codes, End, Pad); not changed.
+        logits: (B, P, >= T, K+1) the model's logits for this input (position t predicts input id t).
+        rng: the step's generator (the draws are inverse-CDF on its uniforms, so a step is reproducible).
+        p: replacement probability per code (End and Pad are never replaced).
+        top_k: draw among the ``top_k`` most likely codes (0: all K codes); End is never drawn.
+    Returns:
+        (B, P, T) int64, a new array.
+    """
+    B, P, T = inp.shape
+    K = vocab.codebook_size
+    scores = logits[:, :, :T, :K].detach().float()
+    if 0 < top_k < K:
+        kth = scores.topk(top_k, dim=-1).values[..., -1:]
+        scores = scores.masked_fill(scores < kth, float("-inf"))
+    cdf = scores.softmax(-1).cumsum(-1).cpu().numpy()
+    u = rng.random((B, P, T, 1)) * cdf[..., -1:]
+    drawn = np.minimum((cdf < u).sum(-1), K - 1)
+    swap = (rng.random(inp.shape) < p) & (inp < K)
+    return np.where(swap, drawn, inp).astype(np.int64)
 
 
 def t2m_loss(logits: torch.Tensor, target: torch.Tensor, pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from parco.train.loop import CSVLog, autocast, lr_at
-from parco.train.t2m_data import Vocab, build_target, drop_edge_token, item_picker, make_batch, t2m_loss
+from parco.train.t2m_data import (Vocab, build_target, drop_edge_token, item_picker, make_batch, mask_inputs,
+                                  self_feed, t2m_loss)
 
 V = Vocab(512)
 
@@ -85,6 +86,40 @@ def test_masking_keeps_04_independently_per_part():
     # independent per part: masks of two parts agree about as often as chance (0.6^2 + 0.4^2)
     agree = float((masked[:, 0] == masked[:, 1]).float().mean())
     assert abs(agree - 0.52) < 0.03
+
+
+def test_masking_helper_draws_what_make_batch_draws():
+    """make_batch's corruption is mask_inputs on the untrimmed input: the same generator state gives the same ids."""
+    samples = [np.full((6, 30), 3, np.int64) for _ in range(8)]
+    inp, tgt = make_batch(samples, np.random.default_rng(5), V, drop_p=0.0, pkeep=0.7)
+    clean, _ = make_batch(samples, np.random.default_rng(5), V, drop_p=0.0, pkeep=1.0)
+    rng = np.random.default_rng(5)
+    for _ in samples:   # make_batch's edge-drop draws come first (one per sample, also at drop_p 0)
+        rng.random()
+    assert np.array_equal(mask_inputs(clean.numpy().copy(), rng, V, 0.7), inp.numpy())
+
+
+def test_self_feed_draws_the_models_codes_at_the_rate_asked():
+    """Scheduled sampling: only codes are replaced (End and Pad stay), at about ``p``, by draws that follow the
+    model's distribution for that position restricted to its top-k codes; End is never drawn."""
+    K = 8
+    v = Vocab(K)
+    B, P, T = 400, 2, 6
+    inp = np.full((B, P, T), 1, np.int64)
+    inp[:, :, 4], inp[:, :, 5] = v.end, v.pad
+    logits = torch.full((B, P, T + 1, K + 1), -30.0)
+    logits[..., 2], logits[..., 3], logits[..., 4] = 0.0, np.log(3.0), -1.0   # codes 3 and 2 at 3:1, then code 4
+    logits[..., K] = 10.0   # End most likely: never drawn
+    out = self_feed(inp, logits, np.random.default_rng(0), v, 0.5, top_k=2)  # the top 2 codes: 3 and 2
+    assert (inp == 1)[:, :, :4].all() and np.array_equal(out[:, :, 4:], inp[:, :, 4:])
+    changed = out[:, :, :4] != 1
+    assert abs(changed.mean() - 0.5) < 0.03
+    drawn = out[:, :, :4][changed]
+    assert set(np.unique(drawn)) <= {2, 3} and abs((drawn == 3).mean() - 0.75) < 0.04
+    full = self_feed(inp, logits, np.random.default_rng(0), v, 1.0, top_k=0)[:, :, :4]
+    assert set(np.unique(full)) <= {2, 3, 4} and (full == 4).any()
+    assert np.array_equal(full, self_feed(inp, logits, np.random.default_rng(0), v, 1.0, top_k=0)[:, :, :4])
+    assert np.array_equal(self_feed(inp, logits, np.random.default_rng(1), v, 0.0), inp)
 
 
 def test_clean_batch_for_validation():

@@ -278,6 +278,26 @@ def test_t2m_cpu_bf16_autocast_trains_and_resumes_exactly(trained):
     assert '"cpu_amp": true' in (straight / "train_config.json").read_text()
 
 
+def test_t2m_self_feed_trains_and_resumes_exactly(trained):
+    """``self_feed`` (``--self-feed``, scheduled sampling): the loss falls, a resumed run repeats the uninterrupted one
+    bit for bit (the model's draws come from the step's generator), and the weights differ from the plain run's."""
+    root, data, _ = trained
+    (straight, _, _), (a, b, f) = _straight_resumed_plain(root, data, "sf", self_feed=0.5, self_feed_top_k=3)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], f[k]) for k in a)
+    val = _rows(straight / "val.csv")
+    assert float(val[-1]["val_loss"]) < float(val[0]["val_loss"]) - 1.0
+    assert '"self_feed": 0.5' in (straight / "train_config.json").read_text()
+
+
+@pytest.mark.parametrize("flag", [["--self-feed", "1.5"], ["--self-feed", "-0.1"], ["--self-feed-top-k", "-1"]])
+def test_cli_self_feed_out_of_range_is_one_line_error(tmp_path, capsys, flag):
+    rc = cli(["train", "t2m", "--data", str(tmp_path), "--vq", str(tmp_path), "--tokens", str(tmp_path),
+              "--out", str(tmp_path / "run"), *flag])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--self-feed" in err and not (tmp_path / "run").exists()
+
+
 def test_cli_cpu_amp_flag_reaches_both_trainers():
     from parco.train.cli import _fields, build_parser
 
