@@ -10,6 +10,9 @@ Per sample (reference §4.5), from the (P, L) code ids of one motion:
    ``pkeep`` = 0.4 and otherwise replaced by Mask (= K + 2), drawn independently per
    part and position (the code's "masked part modelling").
 
+An option, not in the paper: ``self_feed`` (``parco train t2m --self-feed``, scheduled sampling) replaces some codes of
+the clean input by the model's own draws before step 3's corruption.
+
 The loss is per part a cross-entropy over the 51 positions ignoring Pad, averaged
 per sample over its non-pad positions, then over the batch, then summed over parts.
 All randomness comes from the ``numpy.random.Generator`` passed in, so a training
