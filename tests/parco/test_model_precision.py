@@ -4,10 +4,10 @@ The embedded default (parco/assets/default, trained) has greedy decisions whose 
 margin is as small as ~1e-3 on ordinary prompts, below what bf16 or int8 weights can
 preserve (measured on the shipped checkpoints of sessions 6 and 7, 6 prompts x 50 steps, logit
 scale ~22-25: bf16 error at most 0.13-0.20, int8 at most 1.1-1.4 with 99.9 % below 0.56-0.74;
-the int8 flips came at fp32 margins up to 0.18 and 0.33; the session-21 default: int8 error at most 2.2, 99.9 % below 1.04,
-on a logit scale of 36, flips at margins up to 0.63, bf16 up to 0.02). Draft decoding (a reduced-precision plan proposes,
-one fp32 pass verifies) keeps the fp32 greedy tokens exactly for any model; the plain
-reduced-precision plans keep every greedy decision that is not a near-tie.
+the int8 flips came at fp32 margins up to 0.18 and 0.33; the session-21 default: int8 error at most 2.2,
+99.9 % below 1.04, on a logit scale of 36, flips at margins up to 0.63, bf16 up to 0.02). Draft decoding
+(a reduced-precision plan proposes, one fp32 pass verifies) keeps the fp32 greedy tokens exactly for any model;
+the plain reduced-precision plans keep every greedy decision that is not a near-tie.
 """
 from __future__ import annotations
 
